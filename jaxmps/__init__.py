@@ -1,6 +1,7 @@
 """jaxmps: a differentiable MPS particle solver for fluids and dry granular solids, on JAX."""
 
 from . import observables
+from .calibrate import calibrate
 from .neighbors import make_neighbor_search
 from .params import Params, make_params
 from .record import run_and_record

@@ -1,4 +1,4 @@
-"""Command line: ``jaxmps run | plot | scenes``.
+"""Command line: ``jaxmps run | plot | scenes | sweep | calibrate``.
 
 Examples::
 
@@ -7,6 +7,7 @@ Examples::
     jaxmps run hydrostatic --t-end 5 --set width=0.3
     jaxmps plot runs/dam-break
     jaxmps scenes
+    jaxmps calibrate repose --target repose_angle_deg=4 --fit mu --l0 0.01 --out runs/cal
 """
 
 from __future__ import annotations
@@ -114,6 +115,30 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     sw.add_argument("--batch-size", type=int, default=None)
 
+    cal = sub.add_parser(
+        "calibrate", help="fit traced parameters (mu, c_w, ...) to measured observables by gradient descent",
+        description="Fit --fit parameters so the ensemble-mean observables of SCENE match the --target values, "
+                    "differentiating the whole rollout (forward mode, Gauss-Newton). Each fitted parameter starts "
+                    "from its --set value or its default. Writes calibration.json (fitted values under 'fitted', "
+                    "loss and parameter history, iterations, simulator evaluations, wall time, identifiability) "
+                    "and calibration.png into --out.")
+    cal.add_argument("scene")
+    cal.add_argument("--target", action="append", required=True, metavar="OBSERVABLE=VALUE",
+                     help="a measurement, e.g. repose_angle_deg=30 or runout_m=0.25; repeatable")
+    cal.add_argument("--fit", action="append", required=True, metavar="NAME",
+                     help="a parameter to fit (mu, c_w, c_x, nu, rho); repeatable")
+    cal.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    cal.add_argument("--l0", type=float, default=None)
+    cal.add_argument("--t-end", type=float, default=None, help="simulated time of each rollout (s)")
+    cal.add_argument("--members", type=int, default=4, help="ensemble size (perturbed initial conditions)")
+    cal.add_argument("--max-iter", type=int, default=20)
+    cal.add_argument("--tol", type=float, default=0.05, help="stop when every |o - t| / scale is below this "
+                     "(scale: 1 degree, 1 cm)")
+    cal.add_argument("--method", default="gauss-newton", choices=["gauss-newton", "adam"])
+    cal.add_argument("--verify", action="store_true", help="re-simulate the fit with fresh perturbations")
+    cal.add_argument("--float64", action="store_true")
+    cal.add_argument("--out", default=None, help="output folder (default runs/SCENE-calibration)")
+
     sub.add_parser("scenes", help="list the scenes and every option with its default")
     return parser
 
@@ -171,6 +196,34 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _cmd_calibrate(args) -> int:
+    import jax
+
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    from .calibrate import calibrate
+
+    options = parse_sets(args.scene, args.set)
+    if args.l0 is not None:
+        options["l0"] = args.l0
+    targets = {}
+    for item in args.target:
+        if "=" not in item:
+            raise ValueError(f"--target {item!r}: write it as observable=value, e.g. --target repose_angle_deg=30")
+        name, value = item.split("=", 1)
+        try:
+            targets[name.strip()] = float(value)
+        except ValueError:
+            raise ValueError(f"--target {item!r}: the value must be a number") from None
+    out = args.out or f"runs/{args.scene}-calibration"
+    result = calibrate(args.scene, targets, args.fit, t_end=args.t_end, members=args.members, max_iter=args.max_iter,
+                       tol=args.tol, method=args.method, verify=args.verify, out_dir=out, **options)
+    print(f"jaxmps: fitted {result.fitted} in {result.iterations} iterations ({result.evaluations} evaluations, "
+          f"{result.wall_time_s:.1f} s); {result.identifiability['message']}")
+    print(f"jaxmps: wrote {out}/calibration.json and calibration.png")
+    return 0 if result.converged or result.identifiability.get("identifiable") is False else 3
+
+
 def _cmd_plot(args) -> int:
     from .plot import plot_run
 
@@ -193,7 +246,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return {"run": _cmd_run, "plot": _cmd_plot, "scenes": _cmd_scenes, "sweep": _cmd_sweep}[args.command](args)
+        return {"run": _cmd_run, "plot": _cmd_plot, "scenes": _cmd_scenes, "sweep": _cmd_sweep,
+                "calibrate": _cmd_calibrate}[args.command](args)
     except ValueError as e:
         print(f"jaxmps: error: {e}", file=sys.stderr)
         return 2

@@ -15,7 +15,7 @@ from .kernels import lattice_constants
 PRESSURE_SOURCES = ("mixed", "original")
 GRADIENTS = ("min", "cmps")
 FRICTION_MODELS = ("none", "stacking", "pressure")
-FRICTION_STAGES = ("projected", "explicit")
+FRICTION_STAGES = ("projected", "explicit", "implicit")
 FREE_SURFACES = ("virtual", "dirichlet")
 
 
@@ -61,12 +61,20 @@ class SolverSpec:
         viscosity: trace the viscous term (fluid scenes with ν > 0).
         friction: ``"none"``, ``"stacking"`` (the paper's stacking-weight normal force)
             or ``"pressure"`` (Coulomb friction with the solved pressure).
-        friction_stage: ``"explicit"`` (default, the paper's order): friction joins gravity
-            in the explicit prediction, from the velocities at the start of the step; it
-            only relaxes relative motion present before the step. ``"projected"``: friction
-            acts on the velocities after the pressure projection, so it can cancel, up to its
-            cap, the sliding the step itself produced. Neither holds a pile at rest yet: the
-            cap bounds friction by the relative speed, so a slope creeps (see docs/model.md).
+        friction_stage: ``"implicit"`` (default): after the pressure projection, the
+            static-friction condition (a solid particle moves with its neighbours unless the
+            force needed exceeds ``μ N_i``) is solved for the whole solid body by
+            ``friction_sweeps`` projected Jacobi sweeps; settled piles stay at rest.
+            ``"explicit"`` (the paper's order): friction joins gravity in the explicit
+            prediction, from the velocities at the start of the step, capped by the relative
+            speed; it only relaxes relative motion already present, acts like a bounded
+            viscosity, and lets slopes creep. ``"projected"``: the explicit formula applied once
+            to the projected velocities (same cap, same creep).
+        friction_sweeps: projected Jacobi sweeps of the ``"implicit"`` friction solve.
+        stacking_includes_self: the stacking weight ``W_i`` counts particle ``i``'s own weight
+            besides the weight above it (the load on the contacts beneath ``i``). With the paper's
+            strictly-above reading (False) a surface particle has no friction at all, the free
+            surface is a frictionless boundary, and the bulk shears under it without resistance.
         has_fluid: the scene contains fluid particles.
         has_solid: the scene contains solid (granular) particles.
         domain_lo: lower corner of the region particles live in (m).
@@ -101,7 +109,9 @@ class SolverSpec:
     restitution: float = 0.2
     viscosity: bool = True
     friction: str = "none"
-    friction_stage: str = "explicit"
+    friction_stage: str = "implicit"
+    friction_sweeps: int = 30
+    stacking_includes_self: bool = True
     has_fluid: bool = True
     has_solid: bool = False
     neighbor_skin: float = 0.6
@@ -133,6 +143,8 @@ class SolverSpec:
             fail("pressure_source", self.pressure_source, f"choose one of {PRESSURE_SOURCES}")
         if self.friction_stage not in FRICTION_STAGES:
             fail("friction_stage", self.friction_stage, f"choose one of {FRICTION_STAGES}")
+        if self.friction_sweeps < 1:
+            fail("friction_sweeps", self.friction_sweeps, "need at least one sweep (30 is the default)")
         if self.gradient not in GRADIENTS:
             fail("gradient", self.gradient, f"choose one of {GRADIENTS}")
         if self.free_surface not in FREE_SURFACES:

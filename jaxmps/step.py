@@ -24,7 +24,7 @@ from . import pressure as pressure_lib
 from .neighbors import NeighborSearch, overflowed, pair_geometry
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide
-from .physics.friction import friction_acceleration, stacking_weight
+from .physics.friction import friction_acceleration, implicit_friction, stacking_weight
 from .physics.viscosity import viscous_acceleration
 from .spec import SolverSpec
 from .state import DUMMY, FLUID, SOLID, ParticleState
@@ -95,18 +95,26 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
     r_laplacian = spec.re_laplacian * l0
     n0_lap, lam = spec.n0_laplacian, spec.lambda_laplacian
 
+    def normal_force(position, pressure_rows, solid, params, rows):
+        """Normal force ``N_i`` of the solid rows → ``[rows]`` (N)."""
+        mass = particle_mass(spec, params.rho)
+        if spec.friction == "stacking":
+            g_norm = jnp.linalg.norm(params.gravity)
+            weight = stacking_weight(position, solid, mass, g_norm, params.c_x, l0,
+                                     spec.domain_lo, spec.domain_hi)[:rows]
+            if spec.stacking_includes_self:
+                # the contacts below a particle carry its own weight too (a surface particle is not frictionless)
+                weight = weight + mass * g_norm * solid[:rows]
+            return params.c_w * weight
+        # "pressure": Coulomb friction with the solved pressure on one particle face
+        return pressure_rows * l0 ** (spec.dim - 1)
+
     def friction(velocity, position, pressure_rows, kind_all, geometry, w_lap, params, rows):
         """Friction acceleration of the solid rows (the paper's §4) → ``[rows, dim]``."""
         with jax.named_scope("friction"):
             solid = kind_all == SOLID
             mass = particle_mass(spec, params.rho)
-            if spec.friction == "stacking":
-                g_norm = jnp.linalg.norm(params.gravity)
-                weight = stacking_weight(position, solid, mass, g_norm, params.c_x, l0,
-                                         spec.domain_lo, spec.domain_hi)[:rows]
-                normal = params.c_w * weight
-            else:  # "pressure": Coulomb friction with the solved pressure on one particle face
-                normal = pressure_rows * l0 ** (spec.dim - 1)
+            normal = normal_force(position, pressure_rows, solid, params, rows)
             return friction_acceleration(velocity, solid, geometry, w_lap, normal, mass, params.mu, params.dt,
                                          n0_lap, lam, l0)
 
@@ -218,6 +226,15 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             a_f = friction(_pad_rows(velocity, n), full_r_star, p, state.kind, geometry, w_lap_f, params, rows)
             velocity = velocity + dt * a_f
             position = position + dt * dt * a_f
+        elif spec.friction != "none" and spec.friction_stage == "implicit":
+            with jax.named_scope("friction"):
+                solid = state.kind == SOLID
+                w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
+                budget = params.mu * normal_force(full_r_star, p, solid, params, rows) * dt / particle_mass(spec, rho)
+                du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap_f, budget,
+                                       spec.friction_sweeps)
+                velocity = velocity + du
+                position = position + dt * du
 
         finite = jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)) & jnp.all(jnp.isfinite(p))
         error = error | jnp.where(finite, 0, NONFINITE) | jnp.where(courant > spec.courant_max, COURANT, 0)

@@ -84,8 +84,6 @@ def test_friction_slows_the_collapse(solid_and_fluid_collapse):
     assert solid_h > fluid_h
 
 
-@pytest.mark.xfail(strict=True, reason="measured at l0 = 2 cm, t = 0.25 s: solid run-out 0.27 m = 0.58 of the "
-                                       "fluid's; the capped friction slows but does not hold the column")
 def test_solid_column_stays_against_the_wall(solid_and_fluid_collapse):
     fluid_runout, _ = solid_and_fluid_collapse["fluid"]
     solid_runout, solid_h = solid_and_fluid_collapse["solid"]
@@ -128,8 +126,6 @@ def settled_heap():
     return scene, r
 
 
-@pytest.mark.xfail(strict=True, reason="no heap forms: the column spreads flat (angle 0.03 deg at l0 = 2 cm, mu = 0.4) "
-                                       "because the capped friction cannot hold a slope; see test_settled_pile_does_not_creep")
 def test_simulated_heap_angles_agree(settled_heap):
     scene, r = settled_heap
     k = np.asarray(scene.state.kind)
@@ -149,11 +145,11 @@ def test_solid_run_is_reproducible(settled_heap):
     assert abs(ob.repose_angle_deg(np.asarray(again.state.position), k, 0.02) - robust) < 0.1
 
 
-@pytest.mark.xfail(reason="the velocity-capped explicit friction acts as a bounded viscosity (~l0²/dt): a pile "
-                          "keeps creeping; see jaxmps/physics/friction.py", strict=False)
 def test_settled_pile_does_not_creep(settled_heap):
     scene, r = settled_heap
-    more = simulate(scene, t_end=1.0, frame_dt=0.05, progress=False, start_state=r.state)
+    import dataclasses
+
+    more = simulate(dataclasses.replace(scene, state=r.state), t_end=1.0, frame_dt=0.05, progress=False)
     assert np.max(more.diagnostics["max_speed"]) < 1e-3
     x = np.asarray(more.state.position)[np.asarray(scene.state.kind) == jaxmps.SOLID]
     assert np.all(x[:, 1] > 0) and np.all((x[:, 0] > 0) & (x[:, 0] < 0.8))
@@ -190,3 +186,41 @@ def test_new_scenes_validate_options():
     s = jaxmps.build_scene("granular-collapse", l0=0.02, mu=0.2, c_w=0.5, c_x=1.5)
     assert float(s.params.mu) == pytest.approx(0.2) and s.spec.friction == "stacking"
     assert s.info["default_t_end"] > 0 and "repose" in jaxmps.SCENES
+
+
+def _repose_pair_geometry():
+    from jaxmps.neighbors import pair_geometry
+    from jaxmps.operators import pair_weights
+
+    scene = jaxmps.build_scene("repose", l0=0.02, width=0.12, height=0.12, floor_length=0.8)
+    spec = scene.spec
+    search = make_neighbor_search(spec)
+    nbrs = search.allocate(scene.state.position)
+    rows = scene.state.position.shape[0] - spec.n_dummy
+    geometry = pair_geometry(scene.state.position, nbrs.idx, 2 * spec.cutoff + spec.l0, rows)
+    carries = np.asarray(scene.state.kind) != jaxmps.DUMMY
+    w = pair_weights(geometry, spec.re_laplacian * spec.l0, jnp.asarray(carries)[geometry.idx])
+    solid = jnp.asarray(np.asarray(scene.state.kind) == jaxmps.SOLID)
+    return scene, geometry, w, solid, rows
+
+
+@pytest.mark.parametrize("budget_scale", [0.0, 0.05, 1e3])
+def test_implicit_friction_respects_its_budget_and_locks_to_walls(budget_scale):
+    from jaxmps.physics.friction import implicit_friction
+
+    scene, geometry, w, solid, rows = _repose_pair_geometry()
+    n = scene.state.position.shape[0]
+    rng = np.random.default_rng(0)
+    u = jnp.where(solid[:, None], jnp.asarray(rng.normal(0, 0.1, (n, 2)), jnp.float32), 0.0)
+    budget = jnp.full(rows, budget_scale, jnp.float32)
+    du = np.asarray(implicit_friction(u, solid, geometry, w, budget, sweeps=200))
+    s = np.asarray(solid)[:rows]
+    mag = np.linalg.norm(du, axis=-1)
+    assert np.all(mag[~s] == 0)  # walls are not moved
+    assert np.all(mag <= budget_scale * (1 + 1e-5) + 1e-9)  # static friction never exceeds mu N dt / m
+    if budget_scale == 0.0:
+        assert np.all(mag == 0)
+    if budget_scale > 1:
+        # enough friction everywhere: the block moves with the wall that holds it, i.e. comes to rest
+        final = np.asarray(u)[:rows][s] + du[s]
+        assert np.abs(final).max() < 1e-3 * np.abs(np.asarray(u)).max()

@@ -172,3 +172,57 @@ def friction_acceleration(velocity, solid, geometry: PairGeometry, w_laplacian, 
     relative_speed = jnp.sqrt(jnp.sum(relative * relative, axis=-1) + (1e-12) ** 2)
     magnitude = jnp.minimum(mu * normal_force / mass, relative_speed / dt)
     return jnp.where(own(solid, geometry)[:, None], magnitude[:, None] * direction, 0.0)
+
+
+def _clip_to_ball(impulse, radius):
+    """Projects ``[rows, dim]`` vectors onto balls of radius ``[rows]`` (smooth away from |v| = radius)."""
+    norm = jnp.sqrt(jnp.sum(impulse * impulse, axis=-1) + 1e-30)
+    scale = radius / jnp.maximum(norm, radius)
+    return impulse * jnp.where(radius > 0, scale, 0.0)[:, None]
+
+
+def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budget, sweeps: int,
+                      relaxation: float = 0.7) -> jax.Array:
+    """Static friction solved implicitly: the velocity change ``[rows, dim]`` it imposes this step.
+
+    The static-friction condition of the paper's model, imposed on the velocities that gravity
+    and pressure produced this step (``velocity``): a solid particle moves with the weighted mean
+    velocity of its neighbours (walls at rest count), i.e. its relative sliding vanishes, unless
+    the velocity change needed exceeds what friction can supply in one step,
+    ``|Δu_i| ≤ budget_i = μ N_i dt / m``; then it takes the largest change in the direction of
+    the relative velocity. The coupled conditions are solved by ``sweeps`` projected Jacobi
+    iterations (the iteration of rigid-contact friction solvers):
+
+        ū_i = Σ_j w_ij (u_j + Δu_j) / Σ_j w_ij,
+        Δu_i ← Proj_{|·| ≤ budget_i}(Δu_i + ω (ū_i - u_i - Δu_i)).
+
+    At the first sweep the increment points along the paper's e_i (the weighted relative
+    velocity); at the fixed point friction never reverses the relative motion it opposes, and a
+    region whose budget suffices moves rigidly with what holds it (a wall: at rest). The
+    iteration count is static, so the solve is an ordinary differentiable loop; the projection is
+    Lipschitz and has finite derivatives everywhere.
+
+    Args:
+        velocity: ``[n, dim]`` velocities after the pressure projection (walls and dummies 0).
+        solid: ``[n]`` bool, particles that feel friction.
+        geometry: pair geometry (rows = particles with an equation).
+        w_laplacian: ``[rows, k]`` weights over the neighbours that take part.
+        budget: ``[rows]`` largest velocity change friction supplies this step (m/s).
+        sweeps: number of projected Jacobi iterations (static).
+        relaxation: Jacobi relaxation ω in (0, 1]; below 1 damps the sign-alternating mode.
+    """
+    note_traced("friction")
+    rows = geometry.idx.shape[0]
+    n = velocity.shape[0]
+    wsum = jnp.sum(w_laplacian, axis=1)
+    inv_wsum = 1.0 / jnp.where(wsum > 0, wsum, 1.0)
+    is_solid = own(solid, geometry)
+    radius = jnp.where(is_solid & (wsum > 0), budget, 0.0)
+    u_rows = own(velocity, geometry)
+
+    def sweep(_, delta):
+        full = velocity + jnp.concatenate([delta, jnp.zeros((n - rows,) + delta.shape[1:], delta.dtype)])
+        mean = jnp.sum(gather(full, geometry) * w_laplacian[..., None], axis=1) * inv_wsum[:, None]
+        return _clip_to_ball(delta + relaxation * (mean - u_rows - delta), radius)
+
+    return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros_like(u_rows))

@@ -1,0 +1,602 @@
+"""Calibration of traced parameters (μ, C_w, ...) against measured observables, by differentiating rollouts.
+
+>>> result = jaxmps.calibrate("repose", {"repose_angle_deg": 25.0}, fit=["mu"], l0=0.01)
+>>> result.fitted["mu"]
+
+The objective is the mean over a small ensemble of slightly perturbed initial
+conditions (one ``vmap``-ped rollout): granular flow is chaotic particle by
+particle, and the ensemble mean is the smooth quantity a measurement
+constrains. Each observable is a differentiable (soft) version of the
+reported one, a JAX function of the final state
+(:func:`jaxmps.observables.repose_angle_soft` for the angle).
+
+Gradients. With a handful of fitted parameters the Jacobian of the ensemble
+mean is taken in **forward mode** (``jax.jacfwd``): one rollout carries the
+tangents of every fitted parameter alongside the state, so memory does not
+grow with the number of steps, and the pressure solve is differentiated
+implicitly (a second CG solve, see :mod:`jaxmps.pressure`). ``mode="reverse"``
+uses ``jax.grad`` over ``jax.checkpoint``-ed chunks of ``checkpoint_every``
+steps instead (memory ~ steps / chunk + chunk states), for many parameters.
+Neighbour indices are constants of the derivative.
+
+Optimiser. ``method="gauss-newton"`` (default) is a Levenberg–Marquardt
+iteration on the residuals ``(o_k - t_k) / s_k``: a least-squares problem with
+one evaluation (value + Jacobian) per iteration and the Jacobian it needs for
+the identifiability check anyway. ``method="adam"`` uses ``optax.adam`` on the
+loss ``½ Σ r_k²`` (and works with either mode). Parameters are optimised in
+unconstrained coordinates that keep them in bounds: ``μ, ν, ρ = exp(z)``,
+``C_w = sigmoid(z)`` (in (0, 1)), ``C_x = MAX_CX · sigmoid(z)``.
+
+Identifiability. From the sensitivity matrix ``S = ∂r/∂log θ`` at the fitted
+point: if ``S`` has fewer significant singular values than parameters
+(σ_min < 1e-3 σ_max, or fewer observables than parameters), the data cannot
+separate them. With the stacking normal force μ and C_w enter only as the
+product μ·C_w, so fitting both to one angle is flagged and the report gives
+the product, not an arbitrary pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import observables as obs
+from .neighbors import make_neighbor_search
+from .physics.friction import MAX_CX
+from .rollout import make_rollout
+from .scenes import Scene, build_scene
+from .step import ERROR_MESSAGES, NEIGHBOR_OVERFLOW
+
+FITTABLE = ("mu", "c_w", "c_x", "nu", "rho")
+OBSERVABLES = ("repose_angle_deg", "runout_m", "final_height_m", "kinetic_energy_j")
+# Residual scale of each observable: a residual of 1 is one degree, one centimetre, one joule.
+DEFAULT_SCALES = {"repose_angle_deg": 1.0, "runout_m": 0.01, "final_height_m": 0.01, "kinetic_energy_j": 1.0}
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+def to_unconstrained(name: str, value: float) -> float:
+    """Parameter value → unconstrained coordinate ``z``."""
+    _check_in_bounds(name, value)
+    if name == "c_w":
+        return math.log(value / (1.0 - value)) if value < 1.0 else 9.0
+    if name == "c_x":
+        q = value / MAX_CX
+        return math.log(q / (1.0 - q))
+    return math.log(value)
+
+
+def from_unconstrained(name: str, z):
+    """Unconstrained coordinate → parameter value (a JAX function, differentiable)."""
+    if name == "c_w":
+        return jax.nn.sigmoid(z)
+    if name == "c_x":
+        return MAX_CX * jax.nn.sigmoid(z)
+    return jnp.exp(z)
+
+
+def _check_in_bounds(name, value):
+    if name not in FITTABLE:
+        raise ValueError(f"cannot fit {name!r}: choose from {FITTABLE}")
+    value = float(value)
+    ok = math.isfinite(value) and value > 0
+    if name == "c_w":
+        ok = ok and value <= 1.0
+        why = "C_w must lie in (0, 1]"
+    elif name == "c_x":
+        ok = ok and value < MAX_CX
+        why = f"C_x must lie in (0, {MAX_CX})"
+    else:
+        why = f"{name} must be a positive finite number"
+    if not ok:
+        raise ValueError(f"{name}={value!r}: {why}; start the fit from a value inside the bounds with --set "
+                         f"{name}=...")
+
+
+# --------------------------------------------------------------------------- observables
+
+
+def soft_observable(name: str, scene: Scene) -> Callable:
+    """Differentiable version of a reported observable: ``f(position [n,d], velocity [n,d]) -> []``.
+
+    ``repose_angle_deg``: :func:`jaxmps.observables.repose_angle_soft` over the tank's floor.
+    ``runout_m``: soft maximum (temperature l0/10) of the moving particles' x, plus l0/2, from the
+    back wall. ``final_height_m``: soft maximum of the tops of the particles within 2 l0 of the back
+    wall. ``kinetic_energy_j``: ``½ m Σ |u|²`` of the moving particles (per metre of depth in 2D).
+    """
+    if name not in OBSERVABLES:
+        raise ValueError(f"unknown observable {name!r}: the differentiable ones are {OBSERVABLES}")
+    kind = np.asarray(scene.state.kind)
+    moving = obs.moving_mask(kind)
+    l0 = scene.spec.l0
+    tau = l0 / 10
+    width = float(scene.info.get("tank_size", [scene.spec.domain_hi[0]])[0])
+    back = float(scene.info.get("back_wall_x", 0.0))
+    if name == "repose_angle_deg":
+        return lambda p, v: obs.repose_angle_soft(p, kind, l0, (0.0, width))
+    if name == "runout_m":
+        def runout(p, v):
+            x = jnp.where(moving, p[:, 0], -jnp.inf)
+            return tau * jax.scipy.special.logsumexp(x / tau) + 0.5 * l0 - back
+        return runout
+    if name == "final_height_m":
+        def height(p, v):
+            near = jax.nn.sigmoid((2 * l0 - (p[:, 0] - back)) / (l0 / 4))
+            y = p[:, -1] + 0.5 * l0
+            logw = jnp.where(moving, jnp.log(near + 1e-30), -jnp.inf)
+            return tau * jax.scipy.special.logsumexp(logw + y / tau)
+        return height
+    mass = scene.params.rho * l0**scene.spec.dim
+
+    def kinetic(p, v):
+        return 0.5 * mass * jnp.sum(jnp.where(moving[:, None], v * v, 0.0))
+    return kinetic
+
+
+def perturbed_positions(scene: Scene, members: int, amplitude: float, seed: int) -> jax.Array:
+    """``[members, n, dim]`` initial positions: moving particles displaced uniformly by ±amplitude·l0."""
+    rng = np.random.default_rng(seed)
+    pos = np.asarray(scene.state.position)
+    moving = obs.moving_mask(np.asarray(scene.state.kind))
+    out = np.repeat(pos[None], members, axis=0)
+    shift = rng.uniform(-amplitude, amplitude, (members, int(moving.sum()), pos.shape[1])) * scene.spec.l0
+    out[:, moving] += shift
+    return jnp.asarray(out, scene.state.position.dtype)
+
+
+# --------------------------------------------------------------------------- ensemble objective
+
+
+@dataclasses.dataclass
+class EnsembleObjective:
+    """Ensemble-mean observables of one scene as a function of the fitted parameters.
+
+    ``value(theta)`` → ``[n_obs]`` means; ``jacobian(theta)`` → (means ``[n_obs]``, ``[n_obs, n_fit]``)
+    in forward mode; ``members(theta)`` → ``[members, n_obs]``. ``theta`` is the vector of fitted
+    parameter values (in their natural units, ordered as ``fit``).
+    """
+
+    scene: Scene
+    fit: tuple
+    observables: tuple
+    n_steps: int
+    positions: jax.Array
+    checkpoint_every: int | None
+    extra_capacity: int = 8
+    evaluations: int = 0
+    member_rollouts: int = 0
+
+    def __post_init__(self):
+        self._build()
+
+    def _build(self):
+        scene = self.scene
+        search = make_neighbor_search(scene.spec)
+        nbrs = search.allocate(scene.state.position, extra_capacity=self.extra_capacity)
+        rollout = make_rollout(scene.spec, search, self.n_steps, checkpoint_every=self.checkpoint_every,
+                               axis_name="ensemble")
+        fns = [soft_observable(o, scene) for o in self.observables]
+        base = scene.params
+        fit = self.fit
+
+        def member(position, theta):
+            params = base.replace(**{name: theta[i].astype(getattr(base, name).dtype) for i, name in enumerate(fit)})
+            state, flags = rollout(scene.state.replace(position=position), nbrs, params)
+            return jnp.stack([f(state.position, state.velocity) for f in fns]), flags
+
+        def ensemble(theta):
+            values, flags = jax.vmap(member, in_axes=(0, None), axis_name="ensemble")(self.positions, theta)
+            mean = jnp.mean(values, axis=0)
+            return mean, (mean, values, flags)
+
+        self._value = jax.jit(ensemble)
+        self._jacobian = jax.jit(jax.jacfwd(ensemble, has_aux=True))
+
+        def loss(theta, target, scale):
+            mean, aux = ensemble(theta)
+            r = (mean - target) / scale
+            return 0.5 * jnp.sum(r * r), aux
+
+        self._loss_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+    def value(self, theta):
+        theta = jnp.asarray(theta, self.scene.params.mu.dtype)
+        while True:
+            _, (mean, values, flags) = self._value(theta)
+            if np.any(np.asarray(flags) & NEIGHBOR_OVERFLOW):
+                self.extra_capacity += 16
+                self._build()
+                continue
+            break
+        self._account(theta, flags)
+        return np.asarray(mean, float), np.asarray(values, float)
+
+    def jacobian(self, theta):
+        theta = jnp.asarray(theta, self.scene.params.mu.dtype)
+        while True:
+            jac, (mean, values, flags) = self._jacobian(theta)
+            if np.any(np.asarray(flags) & NEIGHBOR_OVERFLOW):
+                self.extra_capacity += 16
+                self._build()
+                continue
+            break
+        self._account(theta, flags)
+        jac = np.asarray(jac, float)
+        if not np.all(np.isfinite(jac)):
+            raise FloatingPointError(f"the rollout Jacobian at {np.asarray(theta).tolist()} is not finite")
+        return np.asarray(mean, float), jac, np.asarray(values, float)
+
+    def loss_and_grad(self, theta, target, scale):
+        theta = jnp.asarray(theta, self.scene.params.mu.dtype)
+        while True:
+            (loss, (mean, values, flags)), grad = self._loss_grad(theta, jnp.asarray(target, theta.dtype),
+                                                                    jnp.asarray(scale, theta.dtype))
+            if np.any(np.asarray(flags) & NEIGHBOR_OVERFLOW):
+                self.extra_capacity += 16
+                self._build()
+                continue
+            break
+        self._account(theta, flags)
+        return float(loss), np.asarray(mean, float), np.asarray(grad, float)
+
+    def _account(self, theta, flags):
+        self.evaluations += 1
+        self.member_rollouts += int(self.positions.shape[0])
+        bad = int(np.bitwise_or.reduce(np.asarray(flags).ravel())) & ~NEIGHBOR_OVERFLOW
+        if bad:
+            why = "; ".join(m for bit, m in ERROR_MESSAGES.items() if bad & bit)
+            raise FloatingPointError(f"a calibration rollout failed at {dict(zip(self.fit, np.asarray(theta).tolist()))}: "
+                                     f"{why}. Reduce dt, or keep the fitted parameters in a physical range.")
+
+
+def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str], t_end: float, *, members: int = 4,
+                   amplitude: float = 0.05, seed: int = 0, checkpoint_every: int | None = None) -> EnsembleObjective:
+    """Builds the :class:`EnsembleObjective` of ``scene`` after ``t_end`` seconds."""
+    if not (math.isfinite(t_end) and t_end > 0):
+        raise ValueError(f"t_end={t_end!r} s: must be a positive finite time")
+    if members < 1:
+        raise ValueError(f"members={members!r}: the ensemble needs at least one member")
+    if not 0.0 <= amplitude < 0.3:
+        raise ValueError(f"amplitude={amplitude!r}: perturb by less than 0.3 l0 (0.05 is the default) or particles "
+                         f"may overlap the walls")
+    for name in fit:
+        _check_in_bounds(name, float(getattr(scene.params, name)))
+    n_steps = max(1, int(round(t_end / float(scene.params.dt))))
+    return EnsembleObjective(scene, tuple(fit), tuple(observables), n_steps,
+                             perturbed_positions(scene, members, amplitude, seed), checkpoint_every)
+
+
+# --------------------------------------------------------------------------- identifiability
+
+
+def identifiability(sensitivity: np.ndarray, fit: Sequence[str], threshold: float = 1e-3) -> dict:
+    """Verdict from the sensitivity matrix ``S = ∂r/∂log θ`` ``[n_obs, n_fit]``.
+
+    Returns a dict: ``identifiable`` (bool), ``singular_values``, ``null_direction`` (the
+    unconstrained combination of log-parameters, if any), ``correlation`` (of the fitted
+    parameters from ``(SᵀS)⁻¹`` where it exists) and a ``message``.
+    """
+    S = np.atleast_2d(np.asarray(sensitivity, float))
+    n_obs, n_fit = S.shape
+    sv = np.linalg.svd(S, compute_uv=False) if S.size else np.zeros(0)
+    sv_full = np.concatenate([sv, np.zeros(max(0, n_fit - len(sv)))])
+    significant = int(np.sum(sv_full > threshold * max(sv_full.max(initial=0.0), 1e-300)))
+    out = dict(identifiable=bool(significant == n_fit and sv_full.max(initial=0.0) > 0),
+               singular_values=sv_full.tolist(), threshold=threshold)
+    if n_fit > 1:
+        _, _, vt = np.linalg.svd(S, full_matrices=True)
+        null = vt[-1]
+        null = null / (np.sign(null[np.argmax(np.abs(null))]) or 1.0)
+        out["null_direction"] = dict(zip(fit, null.round(4).tolist()))
+        fisher = S.T @ S
+        try:
+            cov = np.linalg.inv(fisher)
+            d = np.sqrt(np.diag(cov))
+            out["correlation"] = (cov / np.outer(d, d)).round(6).tolist()
+        except np.linalg.LinAlgError:
+            out["correlation"] = None
+    if out["identifiable"]:
+        out["message"] = f"the measurements constrain all of {list(fit)} (singular values {np.round(sv_full, 4).tolist()})"
+    else:
+        product = (set(fit) >= {"mu", "c_w"} and n_fit == 2 and "null_direction" in out
+                   and abs(abs(out["null_direction"]["mu"]) - abs(out["null_direction"]["c_w"])) < 0.05
+                   and out["null_direction"]["mu"] * out["null_direction"]["c_w"] < 0)
+        if product:
+            out["message"] = ("not identifiable: only the product mu*c_w is constrained (with the stacking normal force "
+                              "mu and c_w enter the friction only as mu*c_w). Hold one fixed (--fit mu) or add a "
+                              "measurement that constrains them differently.")
+        else:
+            out["message"] = (f"not identifiable: {n_obs} measurement(s) constrain only {significant} combination(s) "
+                              f"of {list(fit)}; the unconstrained direction (in log-parameters) is "
+                              f"{out.get('null_direction')}. Fit fewer parameters or add measurements.")
+    return out
+
+
+# --------------------------------------------------------------------------- driver
+
+
+@dataclasses.dataclass
+class CalibrationResult:
+    """What a calibration returns and writes to ``calibration.json``.
+
+    Attributes:
+        fitted: fitted values by name (for a non-identifiable pair only the constrained
+            combination, e.g. ``{"mu*c_w": ...}``).
+        start: starting values.
+        targets: ``{observable: target}``.
+        observables: ensemble-mean observables at the fitted point.
+        loss: final loss ``½ Σ ((o - t)/s)²``.
+        history: one dict per iteration (parameters, loss, observables, gradient).
+        iterations, evaluations, member_rollouts, wall_time_s: cost.
+        identifiability: the verdict (see :func:`identifiability`).
+        converged: the residual met the tolerance.
+        verification: ensemble-mean observables re-simulated with fresh perturbations (if run).
+    """
+
+    fitted: dict
+    start: dict
+    targets: dict
+    observables: dict
+    loss: float
+    history: list
+    iterations: int
+    evaluations: int
+    member_rollouts: int
+    wall_time_s: float
+    identifiability: dict
+    converged: bool
+    settings: dict
+    parameters: dict = dataclasses.field(default_factory=dict)
+    verification: dict | None = None
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _report(it, loss, theta, fit, grad, mean, observables, stream):
+    params = "  ".join(f"{n}={v:.5g}" for n, v in zip(fit, theta))
+    values = "  ".join(f"{o}={m:.4g}" for o, m in zip(observables, mean))
+    g = "  ".join(f"d/d{n}={v:.3g}" for n, v in zip(fit, grad))
+    print(f"[calibrate] iter {it:2d}  loss {loss:.4g}  {params}  |  {values}  |  {g}", file=stream, flush=True)
+
+
+def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t_end: float | None = None,
+              members: int = 4, amplitude: float = 0.05, seed: int = 0, method: str = "gauss-newton",
+              mode: str = "auto", max_iter: int = 20, tol: float = 0.05, scales: dict | None = None,
+              learning_rate: float = 0.1, checkpoint_every: int | None = None, verify: bool = False,
+              progress: bool = True, out_dir=None, **scene_options) -> CalibrationResult:
+    """Fits ``fit`` parameters of scene ``scene_name`` so its ensemble-mean observables match ``targets``.
+
+    Args:
+        scene_name: a registered scene (``repose``, ``granular-collapse``, ``dam-break``, ...).
+        targets: ``{observable: measured value}``, observables from :data:`OBSERVABLES`
+            (e.g. ``{"repose_angle_deg": 34.0}``).
+        fit: parameter names from :data:`FITTABLE`; each starts from its value in
+            ``scene_options`` or the scene default.
+        t_end: simulated time of each rollout (s); default the scene's ``default_t_end``.
+        members: ensemble size (perturbed initial conditions, one vmapped rollout).
+        amplitude: perturbation of the initial positions (fraction of l0, uniform).
+        seed: seed of the perturbations; ``verify`` re-simulates with ``seed + 1``.
+        method: ``"gauss-newton"`` (Levenberg–Marquardt, default) or ``"adam"`` (optax).
+        mode: ``"forward"`` (jacfwd), ``"reverse"`` (grad over checkpointed chunks) or
+            ``"auto"``: forward for up to 4 parameters. Gauss–Newton needs forward mode.
+        max_iter: iteration limit.
+        tol: stop when every scaled residual ``|o - t| / s`` is below this (s: 1° for angles,
+            1 cm for lengths; see ``scales``).
+        scales: per-observable residual scales overriding :data:`DEFAULT_SCALES`.
+        learning_rate: Adam step in the unconstrained coordinates.
+        checkpoint_every: chunk length of ``jax.checkpoint`` in reverse mode (default ≈ √steps).
+        verify: re-simulate the fitted parameters with fresh perturbations and report the
+            observables there.
+        progress: print one line per iteration (loss, parameters, observables, gradient).
+        out_dir: write ``calibration.json`` and ``calibration.png`` there.
+        **scene_options: options of the scene (``l0``, geometry, spec, parameters).
+    """
+    t0 = time.perf_counter()
+    if not targets:
+        raise ValueError("no targets: give at least one measurement, e.g. {'repose_angle_deg': 34.0}")
+    for name, value in targets.items():
+        if name not in OBSERVABLES:
+            raise ValueError(f"target {name!r}: unknown observable; the differentiable ones are {OBSERVABLES}")
+        if not math.isfinite(float(value)):
+            raise ValueError(f"target {name}={value!r}: must be a finite number")
+    fit = tuple(fit)
+    if not fit:
+        raise ValueError("nothing to fit: name at least one parameter, e.g. fit=['mu']")
+    for name in fit:
+        if name not in FITTABLE:
+            raise ValueError(f"cannot fit {name!r}: choose from {FITTABLE}")
+    if len(set(fit)) != len(fit):
+        raise ValueError(f"fit={list(fit)}: a parameter is named twice")
+    if method not in ("gauss-newton", "adam"):
+        raise ValueError(f"method={method!r}: choose 'gauss-newton' or 'adam'")
+    if mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"mode={mode!r}: choose 'auto', 'forward' or 'reverse'")
+    if mode == "auto":
+        mode = "forward" if len(fit) <= 4 else "reverse"
+    if method == "gauss-newton" and mode == "reverse":
+        raise ValueError("Gauss-Newton needs the Jacobian (forward mode); use method='adam' with mode='reverse'")
+    if max_iter < 1:
+        raise ValueError(f"max_iter={max_iter!r}: need at least one iteration")
+
+    scene = build_scene(scene_name, **scene_options)
+    if not scene.spec.has_solid and any(name in ("mu", "c_w", "c_x") for name in fit):
+        raise ValueError(f"scene {scene_name!r} has no solid particles: friction parameters {fit} have no effect")
+    t_end = float(scene.info.get("default_t_end", 1.0)) if t_end is None else float(t_end)
+    observables = tuple(targets)
+    target = np.array([float(targets[o]) for o in observables])
+    scale_map = dict(DEFAULT_SCALES, **(scales or {}))
+    scale = np.array([float(scale_map[o]) for o in observables])
+    n_steps = max(1, int(round(t_end / float(scene.params.dt))))
+    if mode == "reverse" and checkpoint_every is None:
+        checkpoint_every = max(1, int(round(math.sqrt(n_steps))))
+    objective = make_objective(scene, fit, observables, t_end, members=members, amplitude=amplitude, seed=seed,
+                               checkpoint_every=checkpoint_every if mode == "reverse" else None)
+    start = {name: float(getattr(scene.params, name)) for name in fit}
+    z = np.array([to_unconstrained(name, start[name]) for name in fit])
+
+    def theta_of(zv):
+        return np.array([float(from_unconstrained(name, zi)) for name, zi in zip(fit, zv)])
+
+    def dtheta_dz(zv):
+        return np.array([float(jax.grad(lambda q, n=name: from_unconstrained(n, q))(float(zi)))
+                         for name, zi in zip(fit, zv)])
+
+    stream = sys.stderr
+    history = []
+    converged = False
+
+    def evaluate(zv):
+        theta = theta_of(zv)
+        mean, jac, _ = objective.jacobian(theta)
+        r = (mean - target) / scale
+        J = (jac / scale[:, None]) * dtheta_dz(zv)[None, :]  # ∂r/∂z
+        return theta, mean, r, J, float(0.5 * r @ r)
+
+    sensitivity = None
+    if method == "gauss-newton":
+        theta, mean, r, J, loss = evaluate(z)
+        damping = 1e-3
+        jacobian_source = "rollout"
+        for it in range(max_iter):
+            grad_z = J.T @ r
+            history.append(dict(iteration=it, parameters=dict(zip(fit, theta.tolist())), loss=loss,
+                                observables=dict(zip(observables, mean.tolist())), gradient=dict(zip(fit, grad_z.tolist())),
+                                jacobian=jacobian_source))
+            if progress:
+                _report(it, loss, theta, fit, grad_z, mean, observables, stream)
+            if np.all(np.abs(r) < tol):
+                converged = True
+                break
+            if it == max_iter - 1:
+                break
+            JtJ = J.T @ J
+            accepted = False
+            for _ in range(6):
+                A = JtJ + damping * (np.diag(np.diag(JtJ)) + 1e-12 * np.eye(len(fit)))
+                step = -np.linalg.lstsq(A, grad_z, rcond=None)[0]
+                step = step * min(1.0, 1.0 / max(np.abs(step).max(), 1e-300))  # at most a factor e per iteration
+                cand = evaluate(z + step)
+                if cand[4] < loss:
+                    r_old, J_old = r, J
+                    z = z + step
+                    theta, mean, r, J, loss = cand
+                    # Chaotic rollouts can give a rollout derivative that disagrees with how the
+                    # ensemble mean actually responds; if it does not predict the change just seen,
+                    # use the secant (Broyden) update of the previous Jacobian instead.
+                    dr = r - r_old
+                    secant = J_old + np.outer(dr - J_old @ step, step) / (step @ step)
+                    if np.linalg.norm(J @ step - dr) > 0.5 * np.linalg.norm(dr):
+                        J, jacobian_source = secant, "secant"
+                    else:
+                        jacobian_source = "rollout"
+                    damping = max(damping / 3.0, 1e-7)
+                    accepted = True
+                    break
+                damping *= 10.0
+            if not accepted:
+                break
+        sensitivity = J / dtheta_dz(z)[None, :] * theta[None, :]  # ∂r/∂log θ
+    else:
+        import optax
+
+        opt = optax.adam(learning_rate)
+        zj = jnp.asarray(z)
+        state = opt.init(zj)
+        for it in range(max_iter):
+            theta = theta_of(np.asarray(zj))
+            loss, mean, grad_theta = objective.loss_and_grad(theta, target, scale)
+            grad_z = grad_theta * dtheta_dz(np.asarray(zj))
+            history.append(dict(iteration=it, parameters=dict(zip(fit, theta.tolist())), loss=loss,
+                                observables=dict(zip(observables, mean.tolist())), gradient=dict(zip(fit, grad_z.tolist()))))
+            if progress:
+                _report(it, loss, theta, fit, grad_z, mean, observables, stream)
+            r = (mean - target) / scale
+            if np.all(np.abs(r) < tol):
+                converged = True
+                break
+            updates, state = opt.update(jnp.asarray(grad_z), state)
+            zj = optax.apply_updates(zj, updates)
+        z = np.asarray(zj)
+        theta = theta_of(z)
+        if mode == "forward":
+            _, _, _, J, _ = evaluate(z)
+            sensitivity = J / dtheta_dz(z)[None, :] * theta[None, :]
+    verdict = identifiability(sensitivity, fit) if sensitivity is not None else dict(
+        identifiable=None, message="not assessed in reverse mode (needs the Jacobian)")
+    last = history[-1]
+    fitted = dict(last["parameters"])
+    if verdict.get("identifiable") is False:
+        if set(fit) >= {"mu", "c_w"} and "product" in verdict["message"]:
+            fitted = {"mu*c_w": fitted["mu"] * fitted["c_w"]}
+        else:
+            fitted = {}
+    result = CalibrationResult(
+        fitted=fitted, start=start, targets=dict(targets), observables=dict(last["observables"]), loss=last["loss"],
+        history=history, iterations=len(history), evaluations=objective.evaluations,
+        member_rollouts=objective.member_rollouts, wall_time_s=time.perf_counter() - t0, identifiability=verdict,
+        converged=converged, parameters=dict(last["parameters"]),
+        settings=dict(scene=scene_name, scene_options={k: (v if isinstance(v, (int, float, str, bool)) else str(v))
+                                                       for k, v in scene_options.items()},
+                      t_end=t_end, n_steps=n_steps, members=members, amplitude=amplitude, seed=seed, method=method,
+                      mode=mode, tol=tol, scales=dict(zip(observables, scale.tolist())), max_iter=max_iter,
+                      dtype=str(scene.params.mu.dtype)))
+    if verify:
+        check = make_objective(scene, fit, observables, t_end, members=members, amplitude=amplitude, seed=seed + 1)
+        mean, members_values = check.value(theta_of(z))
+        result.verification = dict(seed=seed + 1, observables=dict(zip(observables, mean.tolist())),
+                                   error=dict(zip(observables, (mean - target).tolist())),
+                                   member_values=members_values.tolist())
+    result.wall_time_s = time.perf_counter() - t0
+    if out_dir is not None:
+        write_calibration(out_dir, result)
+    if progress:
+        print(f"[calibrate] {'converged' if converged else 'stopped'} after {result.iterations} iterations, "
+              f"{result.evaluations} evaluations ({result.member_rollouts} member rollouts), "
+              f"{result.wall_time_s:.1f} s: {fitted}; {verdict['message']}", file=stream, flush=True)
+    return result
+
+
+def write_calibration(out_dir, result: CalibrationResult) -> Path:
+    """Writes ``calibration.json`` (atomically) and ``calibration.png`` (loss and parameter history)."""
+    from .io import write_json_atomic
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "calibration.json"
+    write_json_atomic(path, result.to_json())
+    try:
+        plot_calibration(result, out / "calibration.png")
+    except Exception as e:  # a missing plot must not lose the fit
+        print(f"[calibrate] could not draw calibration.png: {e}", file=sys.stderr)
+    return path
+
+
+def plot_calibration(result: CalibrationResult, path) -> Path:
+    """Loss and parameter history of a calibration."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 3.2))
+    ax1, ax2 = fig.subplots(1, 2)
+    its = [h["iteration"] for h in result.history]
+    ax1.semilogy(its, [max(h["loss"], 1e-12) for h in result.history], "o-")
+    ax1.set_xlabel("iteration")
+    ax1.set_ylabel("loss ½Σ((o−t)/s)²")
+    for name in result.start:
+        ax2.plot(its, [h["parameters"][name] for h in result.history], "o-", label=name)
+    ax2.set_xlabel("iteration")
+    ax2.set_ylabel("parameter")
+    ax2.legend()
+    fig.suptitle(", ".join(f"{k} → {v:g}" for k, v in result.targets.items()))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return Path(path)

@@ -1,0 +1,125 @@
+"""Calibration: gradients through rollouts, recovery of a known μ, identifiability, the CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmps
+from jaxmps.calibrate import calibrate, identifiability, make_objective
+
+SMALL = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6)
+T_END = 0.3
+
+
+@pytest.fixture(scope="module")
+def target_runout():
+    scene = jaxmps.build_scene("granular-collapse", mu=0.35, **SMALL)
+    objective = make_objective(scene, ["mu"], ["runout_m"], T_END, members=2)
+    return float(objective.value(np.array([0.35]))[0][0])
+
+
+@pytest.mark.parametrize("start", [0.15, 0.7])
+def test_recovers_mu_from_both_sides(target_runout, start, tmp_path):
+    result = calibrate("granular-collapse", {"runout_m": target_runout}, ["mu"], t_end=T_END, members=2, mu=start,
+                       tol=0.01, progress=False, out_dir=tmp_path, **SMALL)
+    assert result.converged and result.iterations <= 20
+    assert abs(result.fitted["mu"] - 0.35) < 0.03 * 0.35
+    assert result.identifiability["identifiable"] is True
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    assert saved["fitted"]["mu"] == pytest.approx(result.fitted["mu"])
+    assert saved["evaluations"] == result.evaluations and len(saved["history"]) == result.iterations
+    assert (tmp_path / "calibration.png").stat().st_size > 0
+
+
+def test_mu_and_c_w_from_one_measurement_are_flagged(target_runout):
+    result = calibrate("granular-collapse", {"runout_m": target_runout}, ["mu", "c_w"], t_end=T_END, members=2,
+                       max_iter=1, progress=False, **SMALL)
+    verdict = result.identifiability
+    assert verdict["identifiable"] is False and "mu*c_w" in verdict["message"]
+    assert set(result.fitted) == {"mu*c_w"}  # never an arbitrary pair
+    # the unconstrained direction is d log mu = -d log c_w (only the product enters the stacking friction)
+    null = verdict["null_direction"]
+    assert abs(null["mu"] + null["c_w"]) < 0.02
+
+
+def test_identifiability_on_known_sensitivities():
+    assert identifiability(np.array([[1.0, 0.0], [0.0, 2.0]]), ["mu", "c_x"])["identifiable"]
+    rank1 = identifiability(np.array([[1.0, 1.0], [2.0, 2.0]]), ["mu", "c_w"])
+    assert not rank1["identifiable"] and "product" in rank1["message"]
+    assert not identifiability(np.array([[1.0, 0.3]]), ["mu", "c_x"])["identifiable"]  # 1 measurement, 2 unknowns
+
+
+def _central_difference(objective, theta, h=1e-4):
+    # A small step in float64: a 1% step straddles discrete events (collisions, neighbourhood minima switching)
+    # and measures a secant of a rough function, not its derivative (at nu = 5e-3: kinetic-energy slope
+    # -265 at h = 1e-2, -202.56 at 1e-3, -202.547 at 1e-4, against the rollout derivative -202.547).
+    plus = objective.value(np.array([theta * (1 + h)]))[0]
+    minus = objective.value(np.array([theta * (1 - h)]))[0]
+    return (plus - minus) / (2 * h * theta)
+
+
+@pytest.mark.parametrize("nu", [2e-3, 5e-3, 1e-2])
+def test_fluid_rollout_gradient_matches_finite_differences_float64(nu):
+    with jax.enable_x64(True):
+        scene = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.4, tank_height=0.3,
+                                   nu=nu, dt=1e-3, dtype=jnp.float64)
+        objective = make_objective(scene, ["nu"], ["runout_m", "kinetic_energy_j"], 0.1, members=2)
+        _, jac, _ = objective.jacobian(np.array([nu]))
+        fd = _central_difference(objective, nu)
+    np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1)
+
+
+@pytest.mark.parametrize("mu", [0.3, 0.5, 0.7])
+def test_solid_rollout_gradient_matches_finite_differences_float64(mu):
+    with jax.enable_x64(True):
+        scene = jaxmps.build_scene("granular-collapse", mu=mu, dtype=jnp.float64, **SMALL)
+        objective = make_objective(scene, ["mu"], ["runout_m", "final_height_m"], 0.1, members=2)
+        _, jac, _ = objective.jacobian(np.array([mu]))
+        fd = _central_difference(objective, mu)
+    np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, atol=1e-3 * np.abs(fd).max())
+
+
+def test_forward_and_reverse_mode_agree():
+    scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
+    forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
+    reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10)
+    theta = np.array([0.5, 1.0])
+    mean, jac, _ = forward.jacobian(theta)
+    target, scale = np.array([mean[0] - 0.01]), np.array([0.01])
+    loss, mean_r, grad = reverse.loss_and_grad(theta, target, scale)
+    np.testing.assert_allclose(mean_r, mean, rtol=1e-5)
+    np.testing.assert_allclose(grad, jac[0] * (mean[0] - target[0]) / scale[0] ** 2, rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(targets={"repose_angle": 30.0}), "unknown observable"),
+    (dict(targets={"repose_angle_deg": float("nan")}), "finite"),
+    (dict(fit=["friction"]), "cannot fit"),
+    (dict(fit=["c_w"], c_w=1.5), "c_w"),
+    (dict(fit=["mu"], mu=-0.1), "mu"),
+    (dict(method="newton"), "method"),
+])
+def test_calibrate_rejects_bad_input(bad, match):
+    kwargs = dict(targets={"repose_angle_deg": 20.0}, fit=["mu"], progress=False, **SMALL)
+    kwargs.update(bad)
+    targets = kwargs.pop("targets")
+    fit = kwargs.pop("fit")
+    with pytest.raises(ValueError, match=match):
+        calibrate("granular-collapse", targets, fit, **kwargs)
+
+
+def test_cli_calibrate_writes_report(tmp_path, capsys):
+    from jaxmps.cli import main
+
+    rc = main(["calibrate", "granular-collapse", "--target", "runout_m=0.25", "--fit", "mu", "--set", "mu=0.3",
+               "--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set", "floor_length=0.6",
+               "--t-end", "0.1", "--members", "1", "--max-iter", "1", "--out", str(tmp_path)])
+    assert rc in (0, 3)
+    report = json.loads((tmp_path / "calibration.json").read_text())
+    assert set(report) >= {"fitted", "history", "iterations", "evaluations", "wall_time_s", "identifiability"}
+    assert report["start"]["mu"] == pytest.approx(0.3)
+    assert main(["calibrate", "granular-collapse", "--target", "runout=1", "--fit", "mu"]) == 2
+    assert "unknown observable" in capsys.readouterr().err
