@@ -61,25 +61,25 @@ def _central_difference(objective, theta, h=1e-4):
     return (plus - minus) / (2 * h * theta)
 
 
-@pytest.mark.parametrize("nu", [2e-3, 5e-3, 1e-2])
-def test_fluid_rollout_gradient_matches_finite_differences_float64(nu):
+def test_fluid_rollout_gradient_matches_finite_differences_float64():
     with jax.enable_x64(True):
         scene = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.4, tank_height=0.3,
-                                   nu=nu, dt=1e-3, dtype=jnp.float64)
+                                   nu=5e-3, dt=1e-3, dtype=jnp.float64)
         objective = make_objective(scene, ["nu"], ["runout_m", "kinetic_energy_j"], 0.1, members=2)
-        _, jac, _ = objective.jacobian(np.array([nu]))
-        fd = _central_difference(objective, nu)
-    np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1)
+        for nu in (2e-3, 5e-3, 1e-2):  # one compiled objective, three parameter values
+            _, jac, _ = objective.jacobian(np.array([nu]))
+            fd = _central_difference(objective, nu)
+            np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, err_msg=f"nu={nu}")
 
 
-@pytest.mark.parametrize("mu", [0.3, 0.5, 0.7])
-def test_solid_rollout_gradient_matches_finite_differences_float64(mu):
+def test_solid_rollout_gradient_matches_finite_differences_float64():
     with jax.enable_x64(True):
-        scene = jaxmps.build_scene("granular-collapse", mu=mu, dtype=jnp.float64, **SMALL)
+        scene = jaxmps.build_scene("granular-collapse", mu=0.5, dtype=jnp.float64, **SMALL)
         objective = make_objective(scene, ["mu"], ["runout_m", "final_height_m"], 0.1, members=2)
-        _, jac, _ = objective.jacobian(np.array([mu]))
-        fd = _central_difference(objective, mu)
-    np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, atol=1e-3 * np.abs(fd).max())
+        for mu in (0.3, 0.5, 0.7):
+            _, jac, _ = objective.jacobian(np.array([mu]))
+            fd = _central_difference(objective, mu)
+            np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, atol=1e-3 * np.abs(fd).max(), err_msg=f"mu={mu}")
 
 
 def test_forward_and_reverse_mode_agree():

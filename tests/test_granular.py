@@ -12,6 +12,7 @@ from jaxmps.physics.friction import BINS_PER_L0, stacking_weight
 from jaxmps.rollout import make_rollout, simulate
 
 L0 = 0.01
+HEAP_L0 = 0.01  # 144 particles: at 2 cm the 36-particle heap is a single layer whose lone toe particles keep jittering
 
 
 def _brute_stacking(pos, has_mass, mass, g, c_x, l0, lo):
@@ -121,7 +122,7 @@ def test_soft_angle_gradient_is_finite():
 
 @pytest.fixture(scope="module")
 def settled_heap():
-    scene = jaxmps.build_scene("repose", l0=0.02, width=0.12, height=0.12, floor_length=0.8, mu=0.4)
+    scene = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4)
     r = simulate(scene, t_end=1.0, frame_dt=0.05, progress=False)
     return scene, r
 
@@ -130,8 +131,8 @@ def test_simulated_heap_angles_agree(settled_heap):
     scene, r = settled_heap
     k = np.asarray(scene.state.kind)
     x = np.asarray(r.state.position)
-    robust = ob.repose_angle_deg(x, k, 0.02)
-    soft = float(ob.repose_angle_soft(jnp.asarray(x), k, 0.02, (0.0, 0.8)))
+    robust = ob.repose_angle_deg(x, k, HEAP_L0)
+    soft = float(ob.repose_angle_soft(jnp.asarray(x), k, HEAP_L0, (0.0, 0.8)))
     assert np.isfinite(robust) and 0.5 < robust < 60
     assert abs(robust - soft) < 1.0
 
@@ -139,10 +140,10 @@ def test_simulated_heap_angles_agree(settled_heap):
 def test_solid_run_is_reproducible(settled_heap):
     scene, r = settled_heap
     k = np.asarray(scene.state.kind)
-    robust = ob.repose_angle_deg(np.asarray(r.state.position), k, 0.02)
+    robust = ob.repose_angle_deg(np.asarray(r.state.position), k, HEAP_L0)
     again = simulate(scene, t_end=1.0, frame_dt=0.05, progress=False)
     np.testing.assert_array_equal(np.asarray(again.state.position), np.asarray(r.state.position))
-    assert abs(ob.repose_angle_deg(np.asarray(again.state.position), k, 0.02) - robust) < 0.1
+    assert abs(ob.repose_angle_deg(np.asarray(again.state.position), k, HEAP_L0) - robust) < 0.1
 
 
 def test_settled_pile_does_not_creep(settled_heap):
@@ -152,7 +153,9 @@ def test_settled_pile_does_not_creep(settled_heap):
     more = simulate(dataclasses.replace(scene, state=r.state), t_end=1.0, frame_dt=0.05, progress=False)
     assert np.max(more.diagnostics["max_speed"]) < 1e-3
     x = np.asarray(more.state.position)[np.asarray(scene.state.kind) == jaxmps.SOLID]
-    assert np.all(x[:, 1] > 0) and np.all((x[:, 0] > 0) & (x[:, 0] < 0.8))
+    # no particle crosses the first layer of wall particles (centres at -l0/2 and at x = -l0/2, 0.8 + l0/2)
+    h = 0.5 * HEAP_L0
+    assert np.all(x[:, 1] > -h) and np.all((x[:, 0] > -h) & (x[:, 0] < 0.8 + h))
 
 
 def test_grad_of_short_solid_rollout_wrt_mu_is_finite():

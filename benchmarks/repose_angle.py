@@ -1,0 +1,84 @@
+"""Angle of repose against μ, both normal-force options, spread over perturbed initial conditions.
+
+    python benchmarks/repose_angle.py --quick     # repose heap at l0 = 1 cm (about 10 min on 2 cores)
+    python benchmarks/repose_angle.py             # the paper's dam break geometry at l0 = 5 mm, solid
+
+For each μ and each normal force (``stacking``: the paper's C_w W_i; ``pressure``: Coulomb with the
+solved pressure) an ensemble of ``--members`` initial conditions (moving particles displaced by up to
+±0.05 l0) runs as one vmapped rollout; the table gives the mean and spread of the robust angle
+(:func:`jaxmps.observables.repose_angle_deg`), against tan θ = μ (Glover 1995) and the per-particle
+force balance of the stacking model, sin θ = μ C_w (2 C_x + 1) (docs/model.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+import jaxmps
+from jaxmps import observables as ob
+from jaxmps.calibrate import perturbed_positions
+from jaxmps.neighbors import make_neighbor_search
+from jaxmps.rollout import make_rollout
+
+from common import write
+
+
+def run(scene_name, options, mus, frictions, members, t_end):
+    import jax
+
+    rows = []
+    for friction in frictions:
+        for mu in mus:
+            scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, **options)
+            search = make_neighbor_search(scene.spec)
+            nbrs = search.allocate(scene.state.position, extra_capacity=16)
+            n_steps = int(round(t_end / float(scene.params.dt)))
+            rollout = make_rollout(scene.spec, search, n_steps, axis_name="ensemble")
+            positions = perturbed_positions(scene, members, 0.05, seed=0)
+            batched = jax.jit(jax.vmap(lambda p: rollout(scene.state.replace(position=p), nbrs, scene.params),
+                                       axis_name="ensemble"))
+            t0 = time.perf_counter()
+            final, flags = batched(positions)
+            final.position.block_until_ready()
+            wall = time.perf_counter() - t0
+            kind = np.asarray(scene.state.kind)
+            angles = [ob.repose_angle_deg(np.asarray(final.position[i]), kind, scene.spec.l0) for i in range(members)]
+            speeds = [float(np.abs(np.asarray(final.velocity[i])[ob.moving_mask(kind)]).max()) for i in range(members)]
+            runouts = [ob.runout_m(np.asarray(final.position[i]), kind, scene.spec.l0) for i in range(members)]
+            c_w, c_x = float(scene.params.c_w), float(scene.params.c_x)
+            balance = math.degrees(math.asin(min(1.0, mu * c_w * (2 * c_x + 1)))) if friction == "stacking" else \
+                math.degrees(math.atan(mu))
+            rows.append(dict(friction=friction, mu=mu, angle_mean=float(np.nanmean(angles)),
+                             angle_std=float(np.nanstd(angles)), angles=angles, glover_deg=math.degrees(math.atan(mu)),
+                             force_balance_deg=balance, max_speed_final=max(speeds), runout_m=float(np.mean(runouts)),
+                             flags=np.asarray(flags).tolist(), wall_s=wall))
+            print(rows[-1], flush=True)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--members", type=int, default=3)
+    args = ap.parse_args()
+    mus = [0.1, 0.2, 0.3, 0.4, 0.6, 0.8]
+    if args.quick:
+        name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
+    else:
+        name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
+    rows = run(name, options, mus, ["stacking", "pressure"], args.members, t_end)
+    table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}", r["glover_deg"],
+              r["force_balance_deg"], r["max_speed_final"], r["runout_m"]] for r in rows]
+    write("repose_angle" + ("_quick" if args.quick else ""),
+          dict(scene=name, options=options, t_end=t_end, members=args.members, rows=rows),
+          ["normal force", "μ", "θ (deg, mean ± std)", "tan θ = μ (deg)", "force balance (deg)", "max speed end (m/s)",
+           "run-out (m)"], table,
+          notes=f"Scene {name} {options}, t = {t_end} s, {args.members} perturbed initial conditions per row.")
+
+
+if __name__ == "__main__":
+    main()
