@@ -208,28 +208,26 @@ class EnsembleObjective:
 
         self._loss_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
 
-    def value(self, theta):
-        theta = jnp.asarray(theta, self.scene.params.mu.dtype)
+    def _call(self, name, theta, *args):
+        """Runs the compiled function ``name``; on neighbour overflow, reallocates larger and re-runs."""
         while True:
-            _, (mean, values, flags) = self._value(theta)
+            out = getattr(self, name)(theta, *args)
+            flags = out[1][-1] if name == "_jacobian" else (out[0][1][-1] if name == "_loss_grad" else out[1][-1])
             if np.any(np.asarray(flags) & NEIGHBOR_OVERFLOW):
                 self.extra_capacity += 16
                 self._build()
                 continue
-            break
-        self._account(theta, flags)
+            self._account(theta, flags)
+            return out
+
+    def value(self, theta):
+        theta = jnp.asarray(theta, self.scene.params.mu.dtype)
+        _, (mean, values, _) = self._call("_value", theta)
         return np.asarray(mean, float), np.asarray(values, float)
 
     def jacobian(self, theta):
         theta = jnp.asarray(theta, self.scene.params.mu.dtype)
-        while True:
-            jac, (mean, values, flags) = self._jacobian(theta)
-            if np.any(np.asarray(flags) & NEIGHBOR_OVERFLOW):
-                self.extra_capacity += 16
-                self._build()
-                continue
-            break
-        self._account(theta, flags)
+        jac, (mean, values, _) = self._call("_jacobian", theta)
         jac = np.asarray(jac, float)
         if not np.all(np.isfinite(jac)):
             raise FloatingPointError(f"the rollout Jacobian at {np.asarray(theta).tolist()} is not finite")
@@ -237,15 +235,8 @@ class EnsembleObjective:
 
     def loss_and_grad(self, theta, target, scale):
         theta = jnp.asarray(theta, self.scene.params.mu.dtype)
-        while True:
-            (loss, (mean, values, flags)), grad = self._loss_grad(theta, jnp.asarray(target, theta.dtype),
-                                                                    jnp.asarray(scale, theta.dtype))
-            if np.any(np.asarray(flags) & NEIGHBOR_OVERFLOW):
-                self.extra_capacity += 16
-                self._build()
-                continue
-            break
-        self._account(theta, flags)
+        (loss, (mean, _, _)), grad = self._call("_loss_grad", theta, jnp.asarray(target, theta.dtype),
+                                                jnp.asarray(scale, theta.dtype))
         return float(loss), np.asarray(mean, float), np.asarray(grad, float)
 
     def _account(self, theta, flags):
