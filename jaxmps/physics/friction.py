@@ -23,7 +23,7 @@ driving ``g sin θ``:
     pressure:  tan θ ≈ μ                 (Coulomb, Glover 1995)
 
 so the stacking law gives angles above tan θ = μ whenever ``2 C_w C_x > 1/cos θ``, as the paper found.
-Caveat (measured, see tests/test_granular.py): the static cap ``|Δu| ≤ |mean relative velocity|`` uses
+Caveat of the explicit formula (measured; the default is :func:`implicit_friction`): the static cap ``|Δu| ≤ |mean relative velocity|`` uses
 the velocities at the start of the step, so a particle at rest feels no friction and a fully locked
 region relaxes toward its neighbours' mean only once per step. The friction then acts at most like a
 viscosity ``ν ≈ λ / (2d dt)`` (λ of the Laplacian radius; ~0.08 m²/s at l0 = 0.01, dt = 0.8 ms), and a
