@@ -179,18 +179,24 @@ def granular_collapse(*, l0: float = 0.01, width: float = 0.15, height: float = 
         dim: 2 only (the 3D variant is not set up).
         dt: time step (s); default Courant 0.2 at ``sqrt(2 g H)``.
     """
-    _check_l0(l0)
-    if dim != 2:
-        raise ValueError(f"dim={dim!r}: granular-collapse is set up in 2D only; use dam-break with material='solid'")
-    if not floor_length > width:
-        raise ValueError(f"floor_length={floor_length} m must exceed width={width} m: the column must fit on the floor")
-    moving = geometry.block((0.0, 0.0), (width, height), l0, "column")
-    kind = np.full(len(moving), SOLID, np.int32)
     info = dict(column_width=width, column_height=height, floor_length=floor_length, back_wall_x=0.0,
                 default_t_end=2.0)
+    return _solid_column("granular-collapse", l0, dim, width, height, floor_length, 0.0, info, dt, dtype,
+                         spec_options, param_options)
+
+
+def _solid_column(name, l0, dim, width, height, floor_length, x0, info, dt, dtype, spec_options, param_options):
+    """A solid column ``width × height`` at ``x = x0`` on a floor of ``floor_length`` (the granular scenes)."""
+    _check_l0(l0)
+    if dim != 2:
+        raise ValueError(f"dim={dim!r}: {name} is set up in 2D only; use dam-break with material='solid' in 3D")
+    if not floor_length > width:
+        raise ValueError(f"floor_length={floor_length} m must exceed width={width} m: the column must fit on the floor")
+    moving = geometry.block((x0, 0.0), (width, height), l0, "column")
+    kind = np.full(len(moving), SOLID, np.int32)
     tank_size = (floor_length, max(height + 4 * l0, 0.1))
-    return _assemble("granular-collapse", l0, dim, moving, kind, tank_size, "solid", 0.0, dt, free_fall_speed(height),
-                     info, spec_options or {}, param_options or {}, dtype)
+    return _assemble(name, l0, dim, moving, kind, tank_size, "solid", 0.0, dt, free_fall_speed(height), info,
+                     spec_options or {}, param_options or {}, dtype)
 
 
 def repose(*, l0: float = 0.01, width: float = 0.12, height: float = 0.12, floor_length: float = 0.8,
@@ -208,19 +214,12 @@ def repose(*, l0: float = 0.01, width: float = 0.12, height: float = 0.12, floor
         dim: 2 only.
         dt: time step (s); default Courant 0.2 at ``sqrt(2 g H)``.
     """
-    _check_l0(l0)
-    if dim != 2:
-        raise ValueError(f"dim={dim!r}: repose is set up in 2D only")
-    if not floor_length > width:
-        raise ValueError(f"floor_length={floor_length} m must exceed width={width} m")
+    _check_l0(l0)  # before l0 divides
     x0 = l0 * round((floor_length - width) / 2 / l0)
-    moving = geometry.block((x0, 0.0), (width, height), l0, "column")
-    kind = np.full(len(moving), SOLID, np.int32)
     info = dict(column_width=width, column_height=height, floor_length=floor_length, column_x0=x0,
                 default_t_end=2.0)
-    tank_size = (floor_length, max(height + 4 * l0, 0.1))
-    return _assemble("repose", l0, dim, moving, kind, tank_size, "solid", 0.0, dt, free_fall_speed(height), info,
-                     spec_options or {}, param_options or {}, dtype)
+    return _solid_column("repose", l0, dim, width, height, floor_length, x0, info, dt, dtype, spec_options,
+                         param_options)
 
 
 SCENES: dict[str, Callable[..., Scene]] = {
