@@ -222,11 +222,51 @@ def repose(*, l0: float = 0.01, width: float = 0.12, height: float = 0.12, floor
                          param_options)
 
 
+def slope(*, l0: float = 0.01, slope_deg: float = 20.0, height: float = 0.12, floor_length: float = 0.8,
+          dim: int = 2, dt: float | None = None, dtype=None, spec_options=None, param_options=None) -> Scene:
+    """A pre-formed heap at rest: does a slope of ``slope_deg`` stand, or does it slump?
+
+    The particles of a lattice under the triangle (or, cut at ``height``, trapezoid) of flank angle
+    ``slope_deg`` centred on a floor ``floor_length`` wide start at rest. Where the friction holds
+    the slope, nothing moves; where it cannot, the flanks slump to the angle it does hold
+    (measure it with :func:`jaxmps.observables.repose_angle_deg`).
+
+    Args:
+        l0: particle spacing (m).
+        slope_deg: flank angle (degrees), in (0, 90).
+        height: crest height (m).
+        floor_length: tank width (m); the heap's base must fit on it.
+        dim: 2 only.
+        dt: time step (s); default Courant 0.2 at ``sqrt(2 g H)``.
+    """
+    _check_l0(l0)
+    if dim != 2:
+        raise ValueError(f"dim={dim!r}: slope is set up in 2D only")
+    if not (isinstance(slope_deg, (int, float)) and 0 < slope_deg < 90):
+        raise ValueError(f"slope_deg={slope_deg!r}: the flank angle must lie strictly between 0 and 90 degrees")
+    if not (math.isfinite(height) and height >= 3 * l0):
+        raise ValueError(f"height={height!r} m: the heap needs at least three particle rows (>= {3 * l0:g} m)")
+    half_base = height / math.tan(math.radians(slope_deg))
+    if not 2 * half_base < floor_length:
+        raise ValueError(f"slope_deg={slope_deg}, height={height} m: the heap's base ({2 * half_base:.3g} m) does "
+                         f"not fit on floor_length={floor_length} m; lengthen the floor or steepen the slope")
+    lattice = geometry.block((0.0, 0.0), (floor_length, height), l0, "heap")
+    centre = 0.5 * floor_length
+    inside = lattice[:, 1] + 0.5 * l0 <= height - np.abs(lattice[:, 0] - centre) * math.tan(math.radians(slope_deg))
+    moving = lattice[inside]
+    kind = np.full(len(moving), SOLID, np.int32)
+    info = dict(slope_deg=slope_deg, heap_height=height, floor_length=floor_length,
+                default_t_end=1.0)
+    return _assemble("slope", l0, dim, moving, kind, (floor_length, max(height + 4 * l0, 0.1)), "solid", 0.0, dt,
+                     free_fall_speed(height), info, spec_options or {}, param_options or {}, dtype)
+
+
 SCENES: dict[str, Callable[..., Scene]] = {
     "dam-break": dam_break,
     "hydrostatic": hydrostatic,
     "granular-collapse": granular_collapse,
     "repose": repose,
+    "slope": slope,
 }
 
 

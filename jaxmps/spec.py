@@ -15,7 +15,7 @@ from .kernels import lattice_constants
 PRESSURE_SOURCES = ("mixed", "original")
 GRADIENTS = ("min", "cmps")
 FRICTION_MODELS = ("none", "stacking", "pressure")
-FRICTION_STAGES = ("projected", "explicit", "implicit")
+FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise")
 FREE_SURFACES = ("virtual", "dirichlet")
 
 
@@ -69,8 +69,11 @@ class SolverSpec:
             prediction, from the velocities at the start of the step, capped by the relative
             speed; it only relaxes relative motion already present, acts like a bounded
             viscosity, and lets slopes creep. ``"projected"``: the explicit formula applied once
-            to the projected velocities (same cap, same creep).
-        friction_sweeps: projected Jacobi sweeps of the ``"implicit"`` friction solve.
+            to the projected velocities (same cap, same creep). ``"pairwise"``: after the
+            projection, equal and opposite tangential impulses between contact pairs, each capped
+            by ``μ`` times the pair's normal load (Coulomb friction at contacts), solved by
+            ``friction_sweeps`` projected Jacobi sweeps.
+        friction_sweeps: projected Jacobi sweeps of the ``"implicit"`` and ``"pairwise"`` friction solves.
         stacking_includes_self: the stacking weight ``W_i`` counts particle ``i``'s own weight
             besides the weight above it (the load on the contacts beneath ``i``). With the paper's
             strictly-above reading (False) a surface particle has no friction at all, the free

@@ -21,13 +21,14 @@ import jax
 import jax.numpy as jnp
 
 from . import pressure as pressure_lib
-from .neighbors import NeighborSearch, overflowed, pair_geometry
+from .neighbors import NeighborSearch, gather, overflowed, own, pair_geometry
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide
-from .physics.friction import friction_acceleration, implicit_friction, stacking_weight
+from .physics.friction import (contact_crossing_constant, friction_acceleration, implicit_friction,
+                               pairwise_friction, stacking_weight)
 from .physics.viscosity import viscous_acceleration
 from .spec import SolverSpec
-from .state import DUMMY, FLUID, SOLID, ParticleState
+from .state import DUMMY, FLUID, SOLID, WALL, ParticleState
 
 # Error bits carried as data and checked by the host once per chunk.
 NEIGHBOR_OVERFLOW = 1
@@ -117,6 +118,26 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             normal = normal_force(position, pressure_rows, solid, params, rows)
             return friction_acceleration(velocity, solid, geometry, w_lap, normal, mass, params.mu, params.dt,
                                          n0_lap, lam, l0)
+
+    crossing = contact_crossing_constant(spec.dim, spec.re_density)
+
+    def contact_friction(velocity, position, pressure_rows, kind_all, geometry, params, rows):
+        """Velocity change ``[rows, dim]`` of pairwise Coulomb friction (``friction_stage="pairwise"``)."""
+        solid = kind_all == SOLID
+        static = (kind_all == WALL) | (kind_all == DUMMY)
+        solid_j = gather(solid, geometry)
+        static_j = gather(static, geometry)
+        pairs = own(solid, geometry)[:, None] & (solid_j | static_j)
+        w_contact = jnp.where(pairs, pair_weights(geometry, r_density), 0.0)
+        load = jnp.where(solid[:rows], normal_force(position, pressure_rows, solid, params, rows), 0.0)
+        load_j = gather(_pad_rows(load, kind_all.shape[0]), geometry)
+        if spec.friction == "stacking":
+            # the load on the contacts between two particles is the upper one's (the smaller stacking weight)
+            pair_load = jnp.where(static_j, load[:, None], jnp.minimum(load[:, None], load_j))
+        else:
+            pair_load = jnp.where(static_j, load[:, None], 0.5 * (load[:, None] + load_j))
+        capacity = params.mu * params.dt / particle_mass(spec, params.rho) * pair_load * w_contact / crossing
+        return pairwise_friction(velocity, solid, static, geometry, w_contact, capacity, spec.friction_sweeps)
 
     def explicit_acceleration(state, geometry, carries_pressure_j, params, rows):
         kind = state.kind[:rows]
@@ -233,6 +254,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 budget = params.mu * normal_force(full_r_star, p, solid, params, rows) * dt / particle_mass(spec, rho)
                 du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap_f, budget,
                                        spec.friction_sweeps)
+                velocity = velocity + du
+                position = position + dt * du
+        elif spec.friction != "none" and spec.friction_stage == "pairwise":
+            with jax.named_scope("friction"):
+                du = contact_friction(_pad_rows(velocity, n), full_r_star, p, state.kind, geometry, params, rows)
                 velocity = velocity + du
                 position = position + dt * du
 

@@ -227,3 +227,86 @@ def test_implicit_friction_respects_its_budget_and_locks_to_walls(budget_scale):
         # enough friction everywhere: the block moves with the wall that holds it, i.e. comes to rest
         final = np.asarray(u)[:rows][s] + du[s]
         assert np.abs(final).max() < 1e-3 * np.abs(np.asarray(u)).max()
+
+
+def _contact_setup(free_floating):
+    """Repose column at l0 = 2 cm: pair geometry, contact weights and its static/solid masks."""
+    from jaxmps.operators import pair_weights
+
+    scene, geometry, _, solid, rows = _repose_pair_geometry()
+    kind = np.asarray(scene.state.kind)
+    static = jnp.asarray((kind == jaxmps.WALL) | (kind == jaxmps.DUMMY))
+    pairs = np.asarray(solid)[:rows, None] & (np.asarray(solid)[np.asarray(geometry.idx)]
+                                              | (~free_floating & np.asarray(static)[np.asarray(geometry.idx)]))
+    w = jnp.where(jnp.asarray(pairs), pair_weights(geometry, scene.spec.re_density * scene.spec.l0), 0.0)
+    return scene, geometry, w, solid, static, rows
+
+
+@pytest.mark.parametrize("capacity_scale", [0.0, 0.01, 1e3])
+def test_pairwise_friction_is_equal_and_opposite_and_capped(capacity_scale):
+    """Between solids alone the pair impulses cancel (momentum is kept); no pair exceeds its capacity."""
+    from jaxmps.physics.friction import pairwise_friction
+
+    scene, geometry, w, solid, static, rows = _contact_setup(free_floating=True)
+    n = scene.state.position.shape[0]
+    rng = np.random.default_rng(1)
+    u = jnp.where(solid[:, None], jnp.asarray(rng.normal(0, 0.1, (n, 2)), jnp.float32), 0.0)
+    capacity = jnp.where(w > 0, capacity_scale, 0.0)
+    du = np.asarray(pairwise_friction(u, solid, static, geometry, w, capacity, sweeps=100))
+    s = np.asarray(solid)[:rows]
+    assert np.all(du[~s] == 0)
+    assert np.abs(du[s].sum(axis=0)).max() < 1e-4 * max(1.0, np.abs(du).sum())  # Σ Δu = 0: no net force
+    contacts = (np.asarray(w) > 0).sum(axis=1)
+    assert np.all(np.linalg.norm(du, axis=1) <= capacity_scale * contacts * (1 + 1e-4) + 1e-9)
+    if capacity_scale == 0.0:
+        assert np.all(du == 0)
+    if capacity_scale > 1:
+        # unlimited friction: the relative tangential slip of every contact pair is (nearly) gone
+        v = np.asarray(u)[:rows] + du
+        idx, disp = np.asarray(geometry.idx), np.asarray(geometry.displacement)
+        unit = disp / np.maximum(np.linalg.norm(disp, axis=-1, keepdims=True), 1e-12)
+        v_full = np.concatenate([v, np.zeros((n - rows, 2))])
+        rel = v[:, None, :] - v_full[idx]
+        slip = rel - np.sum(rel * unit, axis=-1, keepdims=True) * unit
+        before = np.asarray(u)[:rows][:, None, :] - np.asarray(u)[idx]
+        before = before - np.sum(before * unit, axis=-1, keepdims=True) * unit
+        on = np.asarray(w) > 0
+        assert np.abs(slip[on]).mean() < 0.05 * np.abs(before[on]).mean()
+
+
+def _slope_run(slope_deg, mu, stage, t_end=0.5):
+    scene = jaxmps.build_scene("slope", l0=HEAP_L0, slope_deg=slope_deg, height=0.08,
+                               floor_length=max(0.4, 2.4 * 0.08 / np.tan(np.radians(slope_deg))), mu=mu,
+                               friction_stage=stage)
+    search = make_neighbor_search(scene.spec)
+    nbrs = search.allocate(scene.state.position, extra_capacity=16)
+    rollout = jax.jit(make_rollout(scene.spec, search, int(round(t_end / float(scene.params.dt)))))
+    final, flags = rollout(scene.state, nbrs, scene.params)
+    assert int(flags) == 0
+    kind = np.asarray(scene.state.kind)
+    m = ob.moving_mask(kind)
+    moved = np.linalg.norm(np.asarray(final.position)[m] - np.asarray(scene.state.position)[m], axis=1)
+    return moved, ob.repose_angle_deg(np.asarray(final.position), kind, HEAP_L0)
+
+
+def test_pairwise_friction_holds_a_slope_coulomb_holds():
+    """tan 15° = 0.27 < μ = 0.4: Coulomb friction at the contacts keeps the pre-formed slope at rest."""
+    moved, angle = _slope_run(15.0, 0.4, "pairwise")
+    assert np.mean(moved > 0.5 * HEAP_L0) < 0.05, f"{np.mean(moved > 0.5 * HEAP_L0):.1%} of the heap moved"
+    assert abs(angle - 15.0) < 2.0
+
+
+def test_pairwise_friction_lets_a_steep_slope_slump():
+    """tan 35° = 0.70 > μ = 0.2: the slope cannot stand and slumps well below its starting angle."""
+    moved, angle = _slope_run(35.0, 0.2, "pairwise")
+    assert np.mean(moved > 0.5 * HEAP_L0) > 0.3
+    assert angle < 25.0
+
+
+def test_slope_scene_validates():
+    with pytest.raises(ValueError, match="slope_deg"):
+        jaxmps.build_scene("slope", slope_deg=95.0)
+    with pytest.raises(ValueError, match="floor_length"):
+        jaxmps.build_scene("slope", slope_deg=5.0, height=0.12, floor_length=0.5)
+    with pytest.raises(ValueError, match="friction_stage"):
+        jaxmps.build_scene("slope", friction_stage="pairwize")

@@ -226,3 +226,96 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
         return _clip_to_ball(delta + relaxation * (mean - u_rows - delta), radius)
 
     return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros_like(u_rows))
+
+
+def contact_crossing_constant(dim: int, re: float) -> float:
+    """Shear capacity of a lattice's contacts across a horizontal plane, per particle column → ``K``.
+
+    On the square lattice of spacing l0, the pairs of one particle with its neighbours below it
+    (within ``re`` l0, MPS weight ``w = re/r - 1``) cross ``|Δy|/l0`` horizontal planes each, and a
+    tangential friction force along the pair resists a horizontal slip with the fraction
+    ``sqrt(1 - r̂_x²)`` of its magnitude. ``K = Σ_{Δy<0} w (|Δy|/l0) sqrt(1 - r̂_x²)``, so that
+    pair capacities ``b_ij = μ N_ij w_ij / K`` give a plane the shear strength ``μ N`` per column
+    (see :func:`pairwise_friction`).
+    """
+    reach = int(math.ceil(re))
+    axes = [range(-reach, reach + 1)] * dim
+    import itertools
+
+    total = 0.0
+    for offset in itertools.product(*axes):
+        r = math.sqrt(sum(o * o for o in offset))
+        if r == 0 or r >= re or offset[-1] >= 0:
+            continue
+        w = re / r - 1.0
+        total += w * abs(offset[-1]) * math.sqrt(max(0.0, 1.0 - (offset[0] / r) ** 2))
+    return total
+
+
+def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact, capacity, sweeps: int,
+                      relaxation: float = 1.0, accelerated: bool = True) -> jax.Array:
+    """Static Coulomb friction between contact pairs, solved implicitly: the velocity change ``[rows, dim]``.
+
+    Each contact pair ``(i, j)`` (solid-solid, or solid against a wall) exchanges an equal and
+    opposite tangential impulse ``λ_ij = -λ_ji`` (per unit particle mass) that makes the pair's
+    tangential relative velocity vanish (sticking), unless that needs more than the pair can carry,
+    ``|λ_ij| ≤ capacity_ij``; then the pair slides with the largest impulse against its sliding.
+    Unlike the paper's neighbour-mean condition (:func:`implicit_friction`), a sliding particle
+    drags a neighbour only through their shared contact, so a thin sliding surface layer cannot
+    drag the heavily loaded bulk along with it. Normal relative motion (approach, separation) is
+    left to the pressure: friction gives no cohesion.
+
+    Projected Jacobi over the pairs (``sweeps`` static iterations), with
+    ``v = u + Σ_j λ_ij`` and the tangential relative velocity ``s_ij = P_t (v_i - v_j)``:
+
+        λ_ij ← Proj_{|·| ≤ capacity_ij}(λ_ij - ω w_ij s_ij / (S_i + S_j)),   S_i = Σ_j w_ij.
+
+    Both copies of a pair update with opposite ``s`` and equal weights, so ``λ_ij = -λ_ji`` holds
+    throughout; a wall neighbour (``static``) has zero velocity and takes no impulse.
+
+    Args:
+        velocity: ``[n, dim]`` velocities after the pressure projection (walls and dummies 0).
+        solid: ``[n]`` bool, particles that feel friction.
+        static: ``[n]`` bool, walls and dummies (contacts at rest).
+        geometry: pair geometry (rows = particles with an equation).
+        w_contact: ``[rows, k]`` contact weights (zero for pairs without friction).
+        capacity: ``[rows, k]`` largest impulse per unit mass each pair carries this step (m/s),
+            symmetric in ``(i, j)``.
+        sweeps: number of Jacobi iterations (static).
+        relaxation: ω in (0, 1].
+    """
+    note_traced("friction")
+    rows = geometry.idx.shape[0]
+    n = velocity.shape[0]
+    s_own = jnp.sum(w_contact, axis=1)
+    s_all = jnp.concatenate([s_own, jnp.zeros((n - rows,), s_own.dtype)])
+    s_j = gather(s_all, geometry)
+    step_weight = relaxation * w_contact / jnp.where(s_own[:, None] + s_j > 0, s_own[:, None] + s_j, 1.0)
+    unit = geometry.displacement / jnp.where(geometry.distance > 0, geometry.distance, 1.0)[..., None]
+    moves_j = ~gather(static, geometry)
+    u_rows = own(velocity, geometry)
+    radius = jnp.where(w_contact > 0, capacity, 0.0)
+
+    def tangential(vec):
+        return vec - jnp.sum(vec * unit, axis=-1, keepdims=True) * unit
+
+    def projected_step(impulse):
+        delta = jnp.sum(impulse, axis=1)
+        full = velocity + jnp.concatenate([delta, jnp.zeros((n - rows,) + delta.shape[1:], delta.dtype)])
+        v_j = jnp.where(moves_j[..., None], gather(full, geometry), 0.0)
+        slip = tangential((u_rows + delta)[:, None, :] - v_j)
+        trial = impulse - step_weight[..., None] * slip
+        norm = jnp.sqrt(jnp.sum(trial * trial, axis=-1) + 1e-30)
+        return trial * (radius / jnp.maximum(norm, radius))[..., None] * (radius > 0)[..., None]
+
+    def sweep(k, carry):
+        # Nesterov-accelerated projected gradient (the Jacobi step is a diagonally scaled gradient step of
+        # the pairs' dual quadratic program under ball constraints)
+        impulse, previous = carry
+        beta = (k - 1.0) / (k + 2.0) if accelerated else 0.0
+        extrapolated = impulse + jnp.maximum(beta, 0.0) * (impulse - previous)
+        return projected_step(extrapolated), impulse
+
+    zero = jnp.zeros(geometry.displacement.shape, velocity.dtype)
+    impulse, _ = jax.lax.fori_loop(0, sweeps, sweep, (zero, zero))
+    return jnp.where(own(solid, geometry)[:, None], jnp.sum(impulse, axis=1), 0.0)
