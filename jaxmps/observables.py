@@ -160,20 +160,24 @@ def _surface_profile(x, y, lo, hi, bin_width):
     return centres[keep], top[keep]
 
 
-def repose_angle_deg(position, kind, l0: float, band=(0.2, 0.8), bin_width=None, flank="both") -> float:
-    """Angle of repose (degrees) of a settled pile, robust host version.
+def repose_fit(position, kind, l0: float, band=(0.2, 0.8), bin_width=None, flank="both") -> list[dict]:
+    """Straight-line fits of a settled pile's flanks (the robust repose angle's fits).
+
+    The top surface is the highest particle top per column bin; on each side of the crest the
+    bins whose height lies within ``band`` (fractions of the crest height above the floor) are
+    fitted by least squares, leaving out crest and toe.
 
     Args:
         position: ``[n, dim]`` final positions (2D).
         kind: ``[n]``.
         l0: spacing (m).
-        band: fraction of the pile height (floor to crest) the fit uses on each flank: the crest
-            (above ``band[1]``) and the toe (below ``band[0]``) are left out.
+        band: fraction of the pile height the fit uses on each flank.
         bin_width: column-bin width (m), default l0.
-        flank: ``"both"`` (mean of the flanks that have at least 3 points), ``"left"`` or ``"right"``.
+        flank: ``"both"``, ``"left"`` or ``"right"``.
 
     Returns:
-        the mean angle of the fitted flanks (NaN if no flank has 3 surface points in the band).
+        one dict per flank with at least 3 surface points in the band: ``side``, ``angle_deg``,
+        ``slope``, ``intercept`` (height = slope·x + intercept, m) and ``x_range`` of the fitted bins.
     """
     pos = np.asarray(position, float)
     m = moving_mask(kind) & (pos[:, -1] > -0.5 * l0)
@@ -182,15 +186,29 @@ def repose_angle_deg(position, kind, l0: float, band=(0.2, 0.8), bin_width=None,
     xc, top = _surface_profile(x, y, x.min() - 0.5 * bw, x.max() + bw, bw)
     crest = int(np.argmax(top))
     h = top[crest]
-    angles = []
+    fits = []
     for side, sel in (("left", np.arange(len(xc)) <= crest), ("right", np.arange(len(xc)) >= crest)):
         if flank not in ("both", side):
             continue
         inband = sel & (top >= band[0] * h) & (top <= band[1] * h)
         if inband.sum() >= 3:
-            slope = np.polyfit(xc[inband], top[inband], 1)[0]
-            angles.append(math.degrees(math.atan(abs(slope))))
-    return float(np.mean(angles)) if angles else float("nan")
+            slope, intercept = np.polyfit(xc[inband], top[inband], 1)
+            fits.append(dict(side=side, angle_deg=math.degrees(math.atan(abs(slope))), slope=float(slope),
+                             intercept=float(intercept),
+                             x_range=(float(xc[inband].min()), float(xc[inband].max()))))
+    return fits
+
+
+def repose_angle_deg(position, kind, l0: float, band=(0.2, 0.8), bin_width=None, flank="both") -> float:
+    """Angle of repose (degrees) of a settled pile, robust host version.
+
+    Args: as :func:`repose_fit`.
+
+    Returns:
+        the mean angle of the fitted flanks (NaN if no flank has 3 surface points in the band).
+    """
+    fits = repose_fit(position, kind, l0, band, bin_width, flank)
+    return float(np.mean([f["angle_deg"] for f in fits])) if fits else float("nan")
 
 
 def repose_angle_soft(position, kind, l0: float, x_range, band=(0.2, 0.8), tau=None, sharpness=None,

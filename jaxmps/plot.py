@@ -180,6 +180,49 @@ def snapshot(ax, position, kind, values=None, color_by: str = "kind", title: str
     return artist if len(moving_idx) or not len(fixed_idx) else fixed
 
 
+def pile(ax, position, kind, l0: float, *, band=(0.2, 0.8), title: str | None = None, limits=None):
+    """A settled pile with its fitted flanks drawn on it (the robust repose-angle fit).
+
+    Args:
+        ax: a matplotlib ``Axes``.
+        position: ``[N, 2]`` final positions.
+        kind: ``[N]`` kind codes.
+        l0: particle spacing (m).
+        band: fraction of the pile height each flank's fit uses
+            (:func:`jaxmps.observables.repose_fit`).
+        title: axes title; default the fitted angle(s).
+        limits: axis limits (default: the moving particles with a margin of 5 l0).
+
+    Returns:
+        the list of flank fits (dicts with ``side``, ``angle_deg``, ``slope``, ``intercept``, ``x_range``).
+    """
+    from .observables import moving_mask, repose_fit
+
+    position = np.asarray(position, np.float64)
+    kind = np.asarray(kind)
+    if position.ndim != 2 or position.shape[1] != 2:
+        raise ValueError(f"position has shape {position.shape}; pile() draws 2D piles, [N, 2]")
+    moving = moving_mask(kind)
+    if not moving.any():
+        raise ValueError("no moving particles: there is no pile to draw")
+    if limits is None:
+        p = position[moving]
+        limits = ((p[:, 0].min() - 5 * l0, p[:, 0].max() + 5 * l0), (-3 * l0, p[:, 1].max() + 5 * l0))
+    snapshot(ax, position, kind, color_by="kind", l0=l0, limits=limits)
+    fits = repose_fit(position, kind, l0, band=band)
+    for fit in fits:
+        x0, x1 = fit["x_range"]
+        xs = np.array([x0 - 2 * l0, x1 + 2 * l0])
+        ax.plot(xs, fit["slope"] * xs + fit["intercept"], "r-", lw=1.5, zorder=3)
+        ax.annotate(f"{fit['angle_deg']:.1f}°", (xs.mean(), fit["slope"] * xs.mean() + fit["intercept"]),
+                    textcoords="offset points", xytext=(8 if fit["side"] == "right" else -30, 6), color="r")
+    if title is None:
+        title = ("repose angle " + ", ".join(f"{f['side']} {f['angle_deg']:.1f}°" for f in fits)) if fits else \
+            "no flank to fit"
+    ax.set_title(title)
+    return fits
+
+
 # --------------------------------------------------------------------------- trajectories
 
 

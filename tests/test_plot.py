@@ -165,3 +165,20 @@ def test_plot_run_reads_the_folder(tmp_path):
         assert p.exists() and p.stat().st_size > 1000
     with pytest.raises(FileNotFoundError, match="trajectory.h5"):
         plot.plot_run(tmp_path / "missing")
+
+
+def test_pile_draws_both_fitted_flanks():
+    """A lattice heap with 25° flanks: pile() fits both flanks near 25° and draws one line per flank."""
+    l0, t = 0.01, np.tan(np.radians(25.0))
+    pts = [((i + 0.5) * l0, (j + 0.5) * l0) for i in range(60) for j in range(int(max(0.14 - abs((i + 0.5) * l0 - 0.3) * t, 0) / l0))]
+    position = np.array(pts)
+    kind = np.full(len(position), SOLID)
+    fig = Figure(figsize=(6, 3))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    fits = plot.pile(ax, position, kind, l0)
+    assert sorted(f["side"] for f in fits) == ["left", "right"]
+    assert all(abs(f["angle_deg"] - 25.0) < 2.0 for f in fits)
+    assert len(ax.lines) == 2 and "25" in ax.get_title()
+    with pytest.raises(ValueError, match="no moving particles"):
+        plot.pile(ax, position, np.full(len(position), WALL), l0)
