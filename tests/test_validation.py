@@ -88,3 +88,11 @@ def test_fuzz_bad_sizes_give_value_errors(width, l0):
 def test_fuzz_bad_l0(l0):
     with pytest.raises(ValueError):
         jaxmps.build_scene("hydrostatic", l0=l0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(slope_deg=st.one_of(st.floats(-90, 0), st.floats(90, 1e3), st.just(float("nan")), st.just(float("inf"))),
+       height=st.one_of(st.just(0.12), st.floats(-1, 0.02), st.just(float("nan"))))
+def test_fuzz_bad_slope_scene(slope_deg, height):
+    with pytest.raises(ValueError):
+        jaxmps.build_scene("slope", slope_deg=slope_deg, height=height)
