@@ -1,0 +1,73 @@
+"""Share of the stacking weight (and of each friction solve) in the solid step, at ~2k and ~50k particles.
+
+    python benchmarks/stacking_cost.py
+
+The solid dam break (the paper's geometry at l0 = 5 mm, scaled up for the large size). Times, after
+compilation, the O(n log n) stacking weight alone and the whole step with the implicit and the
+pairwise friction solves, over the same steps from the start of the collapse.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+
+def timed(fn, *args, repeat):
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / repeat
+
+
+def measure(scale, repeat):
+    import jax
+    import jax.numpy as jnp
+
+    import jaxmps
+    from jaxmps.neighbors import make_neighbor_search
+    from jaxmps.physics.friction import stacking_weight
+    from jaxmps.step import make_step
+
+    rows = {}
+    for stage in ("implicit", "pairwise"):
+        scene = jaxmps.build_scene("dam-break", material="solid", l0=0.005, width=0.15 * scale, height=0.30 * scale,
+                                   tank_width=0.60 * scale, tank_height=0.45 * scale, friction_stage=stage)
+        spec, params, state = scene.spec, scene.params, scene.state
+        search = make_neighbor_search(spec)
+        nbrs = search.allocate(state.position, extra_capacity=8)
+        step = jax.jit(make_step(spec, search))
+        rows[f"step_{stage}_ms"] = 1e3 * timed(lambda s: step(s, nbrs, params)[0].position, state, repeat=repeat)
+    solid = state.kind == jaxmps.SOLID
+    weight = jax.jit(lambda p: stacking_weight(p, solid, 1.0, 9.81, params.c_x, spec.l0, spec.domain_lo,
+                                               spec.domain_hi))
+    rows["stacking_ms"] = 1e3 * timed(weight, state.position, repeat=repeat)
+    rows["n_particles"] = int(state.position.shape[0])
+    rows["n_solid"] = int(jnp.sum(solid))
+    rows["stacking_share_implicit"] = rows["stacking_ms"] / rows["step_implicit_ms"]
+    rows["stacking_share_pairwise"] = rows["stacking_ms"] / rows["step_pairwise_ms"]
+    print(rows, flush=True)
+    return rows
+
+
+def main():
+    results = [measure(1.0, 20), measure(5.0, 3)]
+    table = [[r["n_particles"], r["n_solid"], f"{r['stacking_ms']:.2f}", f"{r['step_implicit_ms']:.1f}",
+              f"{r['stacking_share_implicit']:.1%}", f"{r['step_pairwise_ms']:.1f}"] for r in results]
+    common.write("stacking_cost", dict(rows=results),
+                 ["particles", "solid", "stacking weight (ms)", "step, implicit friction (ms)", "stacking share",
+                  "step, pairwise friction (ms)"], table,
+                 notes="Solid dam break at l0 = 5 mm (paper geometry, and scaled 5× in each direction), one step from "
+                       "rest, timed after compilation; the step includes the CG pressure solve.")
+
+
+if __name__ == "__main__":
+    main()
