@@ -1,0 +1,91 @@
+"""Gradient cost and memory of whole-rollout derivatives (issue: differentiable rollouts).
+
+    python benchmarks/gradient_cost.py            # paper resolution, about 10 min on 2 cores
+
+* Cost: wall time of the ensemble-mean run-out (value), of value + forward-mode Jacobian with respect
+  to 2 parameters (μ, C_x) and of value + reverse-mode gradient (``jax.checkpoint`` over chunks of
+  ≈√steps), each timed on its second call (after compilation), on the solid dam break at
+  l0 = 5 mm (3,032 particles), 1 member.
+* Memory: XLA's compiled temporary-buffer size (``memory_analysis().temp_size_in_bytes``) of the
+  same three functions for 500 to 5,000 steps, and of reverse mode without checkpointing; the
+  log–log slope against the step count (√ growth is slope 0.5).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+
+def objective_for(n_steps, checkpoint_every, members=1):
+    import jaxmps
+    from jaxmps.calibrate import make_objective
+
+    scene = jaxmps.build_scene("dam-break", material="solid", l0=0.005, mu=0.4)
+    t_end = n_steps * float(scene.params.dt)
+    return scene, make_objective(scene, ["mu", "c_x"], ["runout_m"], t_end, members=members,
+                                 checkpoint_every=checkpoint_every)
+
+
+def temp_bytes(fn, *args):
+    return int(fn.lower(*args).compile().memory_analysis().temp_size_in_bytes)
+
+
+def main():
+    import jax.numpy as jnp
+
+    theta = jnp.asarray([0.4, 1.0], jnp.float32)
+    target, scale = jnp.asarray([0.3], jnp.float32), jnp.asarray([0.01], jnp.float32)
+
+    # cost at 200 steps
+    n_cost = 200
+    _, obj = objective_for(n_cost, int(round(math.sqrt(n_cost))))
+    cost = {}
+    for name, call in [("value", lambda: obj.value(theta)), ("forward_jacobian_2", lambda: obj.jacobian(theta)),
+                       ("reverse_gradient_2", lambda: obj.loss_and_grad(theta, target, scale))]:
+        call()
+        t0 = time.perf_counter()
+        call()
+        cost[name + "_s"] = time.perf_counter() - t0
+        print(name, cost[name + "_s"], flush=True)
+    cost["forward_ratio"] = cost["forward_jacobian_2_s"] / cost["value_s"]
+    cost["reverse_ratio"] = cost["reverse_gradient_2_s"] / cost["value_s"]
+
+    memory = []
+    for n in [500, 1000, 2000, 5000]:
+        k = int(round(math.sqrt(n)))
+        _, ck = objective_for(n, k)
+        _, plain = objective_for(n, None)
+        row = dict(steps=n, checkpoint_every=k,
+                   value_mb=temp_bytes(ck._value, theta) / 2**20,
+                   forward_mb=temp_bytes(ck._jacobian, theta) / 2**20,
+                   reverse_checkpointed_mb=temp_bytes(ck._loss_grad, theta, target, scale) / 2**20,
+                   reverse_plain_mb=temp_bytes(plain._loss_grad, theta, target, scale) / 2**20)
+        memory.append(row)
+        print(row, flush=True)
+    steps = np.log([r["steps"] for r in memory])
+    slopes = {key: float(np.polyfit(steps, np.log([r[key] for r in memory]), 1)[0])
+              for key in ("value_mb", "forward_mb", "reverse_checkpointed_mb", "reverse_plain_mb")}
+    table = [[r["steps"], r["checkpoint_every"], f"{r['value_mb']:.1f}", f"{r['forward_mb']:.1f}",
+              f"{r['reverse_checkpointed_mb']:.1f}", f"{r['reverse_plain_mb']:.1f}"] for r in memory]
+    table.append(["log–log slope", "", f"{slopes['value_mb']:.2f}", f"{slopes['forward_mb']:.2f}",
+                  f"{slopes['reverse_checkpointed_mb']:.2f}", f"{slopes['reverse_plain_mb']:.2f}"])
+    common.write("gradient_cost", dict(cost=cost, cost_steps=n_cost, memory=memory, slopes=slopes),
+                 ["steps", "chunk", "value (MiB)", "forward, 2 params (MiB)", "reverse, checkpointed (MiB)",
+                  "reverse, no checkpoint (MiB)"], table,
+                 notes=(f"Solid dam break, l0 = 5 mm (3,032 particles), 1 member, run-out of (mu, c_x). Memory: XLA "
+                        f"temporary buffers of the compiled function. Cost over {n_cost} steps (second call): value "
+                        f"{cost['value_s']:.1f} s, value + forward Jacobian {cost['forward_jacobian_2_s']:.1f} s "
+                        f"({cost['forward_ratio']:.2f}x), value + reverse gradient {cost['reverse_gradient_2_s']:.1f} s "
+                        f"({cost['reverse_ratio']:.2f}x)."))
+
+
+if __name__ == "__main__":
+    main()
