@@ -11,7 +11,8 @@ Synthetic recovery of μ = 0.35 from the ensemble-mean run-out of the small gran
 * ``bisection``: on the sign of the residual over [0.1, 1.0] (run-out falls with μ); value only.
 * ``nelder-mead``: scipy's Nelder–Mead on the squared scaled residual in log μ, from the same start;
   value only, stopped at the same residual.
-Wall times are after compilation (each method's first call compiles; that call is not counted in time).
+Wall times: bisection and Nelder–Mead reuse one compiled objective; Gauss–Newton's include compiling
+its own value and Jacobian (``calibrate`` builds its objective).
 """
 
 from __future__ import annotations
