@@ -9,7 +9,8 @@ import subprocess
 import time
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "results"
+# run_all.py --quick points this at results/quick so quick figures never overwrite the full ones
+RESULTS = Path(os.environ.get("JAXMPS_BENCH_RESULTS", Path(__file__).resolve().parent / "results"))
 
 
 def machine() -> dict:
