@@ -364,6 +364,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
               members: int = 4, amplitude: float = 0.05, seed: int = 0, method: str = "gauss-newton",
               mode: str = "auto", max_iter: int = 20, tol: float = 0.05, scales: dict | None = None,
               learning_rate: float = 0.1, checkpoint_every: int | None = None, verify: bool = False,
+              jacobian: str = "rollout",
               progress: bool = True, out_dir=None, **scene_options) -> CalibrationResult:
     """Fits ``fit`` parameters of scene ``scene_name`` so its ensemble-mean observables match ``targets``.
 
@@ -386,6 +387,11 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         scales: per-observable residual scales overriding :data:`DEFAULT_SCALES`.
         learning_rate: Adam step in the unconstrained coordinates.
         checkpoint_every: chunk length of ``jax.checkpoint`` in reverse mode (default ≈ √steps).
+        jacobian: Gauss–Newton's Jacobian: ``"rollout"`` (forward-mode derivative of the whole
+            rollout, replaced by the secant update when it mispredicts a step) or ``"secant"``
+            (derivative-free: a forward difference at the start, Broyden updates from every
+            evaluated step; for observables such as the angle whose rollout derivative is
+            dominated by particle-scale chaos although the ensemble mean is smooth).
         verify: re-simulate the fitted parameters with fresh perturbations and report the
             observables there.
         progress: print one line per iteration (loss, parameters, observables, gradient).
@@ -410,6 +416,10 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         raise ValueError(f"fit={list(fit)}: a parameter is named twice")
     if method not in ("gauss-newton", "adam"):
         raise ValueError(f"method={method!r}: choose 'gauss-newton' or 'adam'")
+    if jacobian not in ("rollout", "secant"):
+        raise ValueError(f"jacobian={jacobian!r}: choose 'rollout' (differentiate the rollout) or 'secant'")
+    if jacobian == "secant" and method != "gauss-newton":
+        raise ValueError("jacobian='secant' is a Gauss-Newton option; use method='gauss-newton'")
     if mode not in ("auto", "forward", "reverse"):
         raise ValueError(f"mode={mode!r}: choose 'auto', 'forward' or 'reverse'")
     if mode == "auto":
@@ -446,18 +456,33 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
     history = []
     converged = False
 
-    def evaluate(zv):
+    def evaluate(zv, with_jacobian=True):
         theta = theta_of(zv)
+        if not with_jacobian:
+            mean = objective.value(theta)[0]
+            r = (mean - target) / scale
+            return theta, mean, r, None, float(0.5 * r @ r)
         mean, jac, _ = objective.jacobian(theta)
         r = (mean - target) / scale
         J = (jac / scale[:, None]) * dtheta_dz(zv)[None, :]  # ∂r/∂z
         return theta, mean, r, J, float(0.5 * r @ r)
 
+    def secant_start(zv):
+        """Value at ``zv`` and a forward-difference Jacobian (one value per parameter, step 0.1 in z)."""
+        theta, mean, r, _, loss = evaluate(zv, with_jacobian=False)
+        J = np.zeros((len(r), len(zv)))
+        for k in range(len(zv)):
+            dz = np.zeros(len(zv))
+            dz[k] = 0.1
+            J[:, k] = (evaluate(zv + dz, with_jacobian=False)[2] - r) / 0.1
+        return theta, mean, r, J, loss
+
     sensitivity = None
     if method == "gauss-newton":
-        theta, mean, r, J, loss = evaluate(z)
+        secant_only = jacobian == "secant"
+        theta, mean, r, J, loss = secant_start(z) if secant_only else evaluate(z)
         damping = 1e-3
-        jacobian_source = "rollout"
+        jacobian_source = "finite difference" if secant_only else "rollout"
         for it in range(max_iter):
             grad_z = J.T @ r
             history.append(dict(iteration=it, parameters=dict(zip(fit, theta.tolist())), loss=loss,
@@ -476,7 +501,11 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                 A = JtJ + damping * (np.diag(np.diag(JtJ)) + 1e-12 * np.eye(len(fit)))
                 step = -np.linalg.lstsq(A, grad_z, rcond=None)[0]
                 step = step * min(1.0, 1.0 / max(np.abs(step).max(), 1e-300))  # at most a factor e per iteration
-                cand = evaluate(z + step)
+                cand = evaluate(z + step, with_jacobian=not secant_only)
+                if secant_only and not cand[4] < loss:
+                    # a rejected step still measures the response: fold it into the secant Jacobian
+                    J = J + np.outer(cand[2] - r - J @ step, step) / (step @ step)
+                    JtJ, grad_z = J.T @ J, J.T @ r
                 if cand[4] < loss:
                     r_old, J_old = r, J
                     z = z + step
@@ -486,7 +515,9 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                     # use the secant (Broyden) update of the previous Jacobian instead.
                     dr = r - r_old
                     secant = J_old + np.outer(dr - J_old @ step, step) / (step @ step)
-                    if np.linalg.norm(J @ step - dr) > 0.5 * np.linalg.norm(dr):
+                    if secant_only:
+                        J = secant
+                    elif np.linalg.norm(J @ step - dr) > 0.5 * np.linalg.norm(dr):
                         J, jacobian_source = secant, "secant"
                     else:
                         jacobian_source = "rollout"
@@ -539,7 +570,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         settings=dict(scene=scene_name, scene_options={k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                                                        for k, v in scene_options.items()},
                       t_end=t_end, n_steps=n_steps, members=members, amplitude=amplitude, seed=seed, method=method,
-                      mode=mode, tol=tol, scales=dict(zip(observables, scale.tolist())), max_iter=max_iter,
+                      jacobian=jacobian, mode=mode, tol=tol, scales=dict(zip(observables, scale.tolist())), max_iter=max_iter,
                       dtype=str(scene.params.mu.dtype)))
     if verify:
         check = make_objective(scene, fit, observables, t_end, members=members, amplitude=amplitude, seed=seed + 1)

@@ -135,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--tol", type=float, default=0.05, help="stop when every |o - t| / scale is below this "
                      "(scale: 1 degree, 1 cm)")
     cal.add_argument("--method", default="gauss-newton", choices=["gauss-newton", "adam"])
+    cal.add_argument("--jacobian", default="rollout", choices=["rollout", "secant"],
+                     help="Gauss-Newton Jacobian: the rollout derivative (default) or derivative-free secant updates")
     cal.add_argument("--verify", action="store_true", help="re-simulate the fit with fresh perturbations")
     cal.add_argument("--float64", action="store_true")
     cal.add_argument("--out", default=None, help="output folder (default runs/SCENE-calibration)")
@@ -217,7 +219,7 @@ def _cmd_calibrate(args) -> int:
             raise ValueError(f"--target {item!r}: the value must be a number") from None
     out = args.out or f"runs/{args.scene}-calibration"
     result = calibrate(args.scene, targets, args.fit, t_end=args.t_end, members=args.members, max_iter=args.max_iter,
-                       tol=args.tol, method=args.method, verify=args.verify, out_dir=out, **options)
+                       tol=args.tol, method=args.method, jacobian=args.jacobian, verify=args.verify, out_dir=out, **options)
     print(f"jaxmps: fitted {result.fitted} in {result.iterations} iterations ({result.evaluations} evaluations, "
           f"{result.wall_time_s:.1f} s); {result.identifiability['message']}")
     print(f"jaxmps: wrote {out}/calibration.json and calibration.png")

@@ -123,3 +123,14 @@ def test_cli_calibrate_writes_report(tmp_path, capsys):
     assert report["start"]["mu"] == pytest.approx(0.3)
     assert main(["calibrate", "granular-collapse", "--target", "runout=1", "--fit", "mu"]) == 2
     assert "unknown observable" in capsys.readouterr().err
+
+
+def test_secant_jacobian_recovers_mu_without_differentiating(target_runout):
+    """jacobian='secant': derivative-free Gauss-Newton (forward difference, then Broyden updates)."""
+    result = calibrate("granular-collapse", {"runout_m": target_runout}, ["mu"], t_end=T_END, members=2, mu=0.7,
+                       tol=0.01, jacobian="secant", progress=False, **SMALL)
+    assert result.converged and result.iterations <= 20
+    assert abs(result.fitted["mu"] - 0.35) < 0.03 * 0.35
+    assert result.history[0]["jacobian"] == "finite difference"
+    with pytest.raises(ValueError, match="jacobian"):
+        calibrate("granular-collapse", {"runout_m": target_runout}, ["mu"], jacobian="numeric", **SMALL)
