@@ -475,6 +475,9 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
             dz = np.zeros(len(zv))
             dz[k] = 0.1
             J[:, k] = (evaluate(zv + dz, with_jacobian=False)[2] - r) / 0.1
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+            raise FloatingPointError(f"the observables {observables} are not finite near {dict(zip(fit, theta.tolist()))} "
+                                     f"(e.g. no slope to fit): start elsewhere or choose another observable")
         return theta, mean, r, J, loss
 
     sensitivity = None
@@ -502,7 +505,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                 step = -np.linalg.lstsq(A, grad_z, rcond=None)[0]
                 step = step * min(1.0, 1.0 / max(np.abs(step).max(), 1e-300))  # at most a factor e per iteration
                 cand = evaluate(z + step, with_jacobian=not secant_only)
-                if secant_only and not cand[4] < loss:
+                if secant_only and not cand[4] < loss and np.all(np.isfinite(cand[2])):
                     # a rejected step still measures the response: fold it into the secant Jacobian
                     J = J + np.outer(cand[2] - r - J @ step, step) / (step @ step)
                     JtJ, grad_z = J.T @ J, J.T @ r
