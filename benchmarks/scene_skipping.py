@@ -11,6 +11,7 @@ motion. Also the neighbour-list skin: the default (0.6 l0, lists survive several
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -47,16 +48,18 @@ def main():
     import jaxmps
 
     cases = [
-        ("fluid", "as built (no friction traced)", dict(material="fluid")),
-        ("fluid", "+ stacking friction traced, μ = 0", dict(material="fluid", has_solid=True, friction="stacking",
-                                                              mu=0.0)),
-        ("fluid", "neighbour skin 0 (rebuild every step)", dict(material="fluid", neighbor_skin=0.0)),
-        ("solid", "as built (no viscosity traced)", dict(material="solid")),
-        ("solid", "+ viscosity traced, ν = 0", dict(material="solid", viscosity=True, has_fluid=True, nu=0.0)),
+        ("fluid", "as built (no friction traced)", dict(material="fluid"), {}),
+        ("fluid", "+ stacking friction traced, μ = 0", dict(material="fluid", mu=0.0),
+         dict(has_solid=True, friction="stacking")),
+        ("fluid", "neighbour skin 0 (rebuild every step)", dict(material="fluid", neighbor_skin=0.0), {}),
+        ("solid", "as built (no viscosity traced)", dict(material="solid"), {}),
+        ("solid", "+ viscosity traced, ν = 0", dict(material="solid", nu=0.0), dict(viscosity=True, has_fluid=True)),
     ]
     rows, reference = [], {}
-    for material, label, options in cases:
+    for material, label, options, forced in cases:
         scene = jaxmps.build_scene("dam-break", l0=0.005, **options)
+        if forced:  # trace a term the scene does not need (the scene validation would refuse it)
+            scene = dataclasses.replace(scene, spec=dataclasses.replace(scene.spec, **forced))
         r = time_steps(scene)
         if material not in reference:
             reference[material] = r
