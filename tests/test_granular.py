@@ -158,8 +158,9 @@ def test_settled_pile_does_not_creep(settled_heap):
     assert np.all(x[:, 1] > -h) and np.all((x[:, 0] > -h) & (x[:, 0] < 0.8 + h))
 
 
-def test_grad_of_short_solid_rollout_wrt_mu_is_finite():
-    scene = _small("solid", mu=0.4)
+@pytest.mark.parametrize("stage", ["implicit", "pairwise"])
+def test_grad_of_short_solid_rollout_wrt_mu_is_finite(stage):
+    scene = _small("solid", mu=0.4, friction_stage=stage)
     search = make_neighbor_search(scene.spec)
     nbrs = search.allocate(scene.state.position, extra_capacity=8)
     rollout = make_rollout(scene.spec, search, n_steps=15)
