@@ -33,9 +33,7 @@ def run(stages, slopes, mus, l0, height, t_end):
     rows = []
     for stage in stages:
         for slope in slopes:
-            floor = max(0.4, 2.4 * height / math.tan(math.radians(slope)))
-            scene = jaxmps.build_scene("slope", l0=l0, slope_deg=slope, height=height, floor_length=floor,
-                                       friction_stage=stage)
+            scene = jaxmps.build_scene("slope", l0=l0, slope_deg=slope, height=height, friction_stage=stage)
             search = make_neighbor_search(scene.spec)
             nbrs = search.allocate(scene.state.position, extra_capacity=16)
             n_steps = int(round(t_end / float(scene.params.dt)))

@@ -353,6 +353,11 @@ class CalibrationResult:
         return dataclasses.asdict(self)
 
 
+def _broyden(J, dr, step):
+    """Broyden's rank-one update of the Jacobian ``J`` so that it maps ``step`` to the observed ``dr``."""
+    return J + np.outer(dr - J @ step, step) / (step @ step)
+
+
 def _report(it, loss, theta, fit, grad, mean, observables, stream):
     params = "  ".join(f"{n}={v:.5g}" for n, v in zip(fit, theta))
     values = "  ".join(f"{o}={m:.4g}" for o, m in zip(observables, mean))
@@ -507,7 +512,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                 cand = evaluate(z + step, with_jacobian=not secant_only)
                 if secant_only and not cand[4] < loss and np.all(np.isfinite(cand[2])):
                     # a rejected step still measures the response: fold it into the secant Jacobian
-                    J = J + np.outer(cand[2] - r - J @ step, step) / (step @ step)
+                    J = _broyden(J, cand[2] - r, step)
                     JtJ, grad_z = J.T @ J, J.T @ r
                 if cand[4] < loss:
                     r_old, J_old = r, J
@@ -517,7 +522,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                     # ensemble mean actually responds; if it does not predict the change just seen,
                     # use the secant (Broyden) update of the previous Jacobian instead.
                     dr = r - r_old
-                    secant = J_old + np.outer(dr - J_old @ step, step) / (step @ step)
+                    secant = _broyden(J_old, dr, step)
                     if secant_only:
                         J = secant
                     elif np.linalg.norm(J @ step - dr) > 0.5 * np.linalg.norm(dr):

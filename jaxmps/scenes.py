@@ -222,7 +222,7 @@ def repose(*, l0: float = 0.01, width: float = 0.12, height: float = 0.12, floor
                          param_options)
 
 
-def slope(*, l0: float = 0.01, slope_deg: float = 20.0, height: float = 0.12, floor_length: float = 0.8,
+def slope(*, l0: float = 0.01, slope_deg: float = 20.0, height: float = 0.12, floor_length: float | None = None,
           dim: int = 2, dt: float | None = None, dtype=None, spec_options=None, param_options=None) -> Scene:
     """A pre-formed heap at rest: does a slope of ``slope_deg`` stand, or does it slump?
 
@@ -235,7 +235,8 @@ def slope(*, l0: float = 0.01, slope_deg: float = 20.0, height: float = 0.12, fl
         l0: particle spacing (m).
         slope_deg: flank angle (degrees), in (0, 90).
         height: crest height (m).
-        floor_length: tank width (m); the heap's base must fit on it.
+        floor_length: tank width (m); the heap's base must fit on it. Default: the base plus 20 %
+            (at least 0.4 m), so slumping flanks have room.
         dim: 2 only.
         dt: time step (s); default Courant 0.2 at ``sqrt(2 g H)``.
     """
@@ -247,6 +248,8 @@ def slope(*, l0: float = 0.01, slope_deg: float = 20.0, height: float = 0.12, fl
     if not (math.isfinite(height) and height >= 3 * l0):
         raise ValueError(f"height={height!r} m: the heap needs at least three particle rows (>= {3 * l0:g} m)")
     half_base = height / math.tan(math.radians(slope_deg))
+    if floor_length is None:
+        floor_length = max(0.4, 2.4 * half_base)
     if not 2 * half_base < floor_length:
         raise ValueError(f"slope_deg={slope_deg}, height={height} m: the heap's base ({2 * half_base:.3g} m) does "
                          f"not fit on floor_length={floor_length} m; lengthen the floor or steepen the slope")

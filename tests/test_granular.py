@@ -276,9 +276,7 @@ def test_pairwise_friction_is_equal_and_opposite_and_capped(capacity_scale):
 
 
 def _slope_run(slope_deg, mu, stage, t_end=0.5):
-    scene = jaxmps.build_scene("slope", l0=HEAP_L0, slope_deg=slope_deg, height=0.08,
-                               floor_length=max(0.4, 2.4 * 0.08 / np.tan(np.radians(slope_deg))), mu=mu,
-                               friction_stage=stage)
+    scene = jaxmps.build_scene("slope", l0=HEAP_L0, slope_deg=slope_deg, height=0.08, mu=mu, friction_stage=stage)
     search = make_neighbor_search(scene.spec)
     nbrs = search.allocate(scene.state.position, extra_capacity=16)
     rollout = jax.jit(make_rollout(scene.spec, search, int(round(t_end / float(scene.params.dt)))))

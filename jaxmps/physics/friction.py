@@ -175,10 +175,10 @@ def friction_acceleration(velocity, solid, geometry: PairGeometry, w_laplacian, 
 
 
 def _clip_to_ball(impulse, radius):
-    """Projects ``[rows, dim]`` vectors onto balls of radius ``[rows]`` (smooth away from |v| = radius)."""
+    """Projects ``[..., dim]`` vectors onto balls of radius ``[...]`` (smooth away from |v| = radius)."""
     norm = jnp.sqrt(jnp.sum(impulse * impulse, axis=-1) + 1e-30)
     scale = radius / jnp.maximum(norm, radius)
-    return impulse * jnp.where(radius > 0, scale, 0.0)[:, None]
+    return impulse * jnp.where(radius > 0, scale, 0.0)[..., None]
 
 
 def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budget, sweeps: int,
@@ -304,9 +304,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
         full = velocity + jnp.concatenate([delta, jnp.zeros((n - rows,) + delta.shape[1:], delta.dtype)])
         v_j = jnp.where(moves_j[..., None], gather(full, geometry), 0.0)
         slip = tangential((u_rows + delta)[:, None, :] - v_j)
-        trial = impulse - step_weight[..., None] * slip
-        norm = jnp.sqrt(jnp.sum(trial * trial, axis=-1) + 1e-30)
-        return trial * (radius / jnp.maximum(norm, radius))[..., None] * (radius > 0)[..., None]
+        return _clip_to_ball(impulse - step_weight[..., None] * slip, radius)
 
     def sweep(k, carry):
         # Nesterov-accelerated projected gradient (the Jacobi step is a diagonally scaled gradient step of
