@@ -46,8 +46,10 @@ def free_surface(n_star: jax.Array, count: jax.Array, spec: SolverSpec) -> jax.A
 def source_term(spec: SolverSpec, rho, dt, number_density, divergence_u=None):
     """Right-hand side ``b`` of ``A P = b`` (``[n]``; SPD sign convention).
 
-    * ``original``: ``b = ρ/dt² (n* - n0)/n0`` with ``n*`` at the predicted
-      positions (Koshizuka & Oka 1996).
+    * ``original``: ``b = c ρ/dt² (n* - n0)/n0`` with ``n*`` at the predicted
+      positions (Koshizuka & Oka 1996) and the relaxation coefficient
+      ``c = spec.source_relaxation`` (0.2, as in published MPS codes; 1 is the
+      literal 1996 form).
     * ``mixed``: ``b = -ρ/dt ∇·u* + γ ρ/dt² (n^k - n0)/n0`` (Tanaka & Masunaga
       2010; Lee et al. 2011) with ``n^k`` at the start of the step: ``n*`` already
       contains ``-dt n0 ∇·u*``, and using it would weight the divergence by
@@ -59,7 +61,7 @@ def source_term(spec: SolverSpec, rho, dt, number_density, divergence_u=None):
     n0 = spec.n0_density
     density_error = (number_density - n0) / n0
     if spec.pressure_source == "original":
-        return rho / dt**2 * density_error
+        return spec.source_relaxation * rho / dt**2 * density_error
     if spec.pressure_source == "mixed":
         return -rho / dt * divergence_u + spec.source_gamma * rho / dt**2 * density_error
     raise ValueError(f"unknown pressure_source {spec.pressure_source!r}")

@@ -52,6 +52,11 @@ class SolverSpec:
             for linear pressure fields on truncated (free-surface) neighbourhoods.
         clamp_negative_pressure: set negative solved pressures to zero (customary in MPS).
         source_gamma: weight γ of the density-deviation term in the mixed source.
+        source_relaxation: relaxation coefficient of the original source, ``b = c ρ/dt² (n* - n0)/n0``;
+            0.2 is the customary value of published MPS codes (the Koshizuka-lab sample code,
+            MPS-Basic). 1.0 is the literal 1996 form, which blows up in the dam break: at
+            l0 = 1 cm it stops on the Courant guard by t = 0.05 s at every Courant number tried
+            (0.05-0.2), with particles at hundreds of m/s.
         compressibility: artificial compressibility α (1/Pa) on the diagonal of the
             pressure equation; keeps the operator positive definite.
         cg_tol: relative residual at which conjugate gradients stops.
@@ -105,6 +110,7 @@ class SolverSpec:
     gradient_correction: bool = True
     clamp_negative_pressure: bool = True
     source_gamma: float = 0.01
+    source_relaxation: float = 0.2
     compressibility: float = 0.45e-9
     cg_tol: float = 1e-5
     cg_max_iter: int = 400
@@ -156,6 +162,8 @@ class SolverSpec:
             fail("friction", self.friction, f"choose one of {FRICTION_MODELS}")
         if not 0.0 <= self.source_gamma <= 1.0:
             fail("source_gamma", self.source_gamma, "must lie in [0, 1]; 0.01-0.2 are usual")
+        if not 0.0 < self.source_relaxation <= 1.0:
+            fail("source_relaxation", self.source_relaxation, "must lie in (0, 1]; 0.2 is customary")
         if not self.compressibility >= 0.0:
             fail("compressibility", self.compressibility, "must be >= 0 (1/Pa)")
         if not 0.0 < self.cg_tol < 1.0:

@@ -5,7 +5,7 @@ import pytest
 
 import jaxmps
 from jaxmps import observables as obs
-from jaxmps.rollout import simulate
+from jaxmps.rollout import SimulationError, simulate
 
 
 def test_small_3d_dam_break_keeps_every_particle_in_the_tank():
@@ -78,3 +78,16 @@ def test_coarse_dam_break_front_follows_koshizuka_oka():
     err = report["vs_koshizuka_oka_mps"]
     assert err["n_points"] >= 12
     assert err["mean_abs"] < 0.08, f"mean |dZ| = {err['mean_abs']:.3f} L"
+
+
+def test_coarse_dam_break_with_the_original_source_runs_and_follows_koshizuka_oka():
+    """The original (density-deviation) source with its customary relaxation 0.2 runs the dam break
+    through the front's whole range; the literal form (relaxation 1) stops on the Courant guard."""
+    scene = jaxmps.build_scene("dam-break", l0=0.01, pressure_source="original")
+    result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
+    report = obs.dam_break_report(result.times, result.frames["position"], scene.state.kind, scene.spec.l0,
+                                  scene.info["column_width"])
+    assert report["vs_koshizuka_oka_mps"]["mean_abs"] < 0.08, report["vs_koshizuka_oka_mps"]
+    literal = jaxmps.build_scene("dam-break", l0=0.01, pressure_source="original", source_relaxation=1.0)
+    with pytest.raises(SimulationError, match="Courant"):
+        simulate(literal, t_end=0.1, frame_dt=0.005, progress=False)
