@@ -21,6 +21,50 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
+def measure(scene, t_end: float, settle: float, progress: bool = True) -> dict:
+    """Runs still water ``scene`` and returns its bottom-pressure, spurious-speed and penetration figures."""
+    import jaxmps
+    from jaxmps import observables as obs
+    from jaxmps.rollout import SimulationError, simulate
+
+    kind = np.asarray(scene.state.kind)
+    width, H, l0 = scene.info["tank_size"][0], scene.info["water_depth"], scene.info["l0"]
+    error = None
+    try:
+        result = simulate(scene, t_end=t_end, frame_dt=0.05, progress=progress)
+    except SimulationError as e:
+        result, error = e.result, str(e)
+    settled = result.times >= settle
+    g, rho = 9.81, float(scene.params.rho)
+    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
+                                l0, H, rho, g)
+    fluid = kind == jaxmps.FLUID
+    speed = np.linalg.norm(result.frames["velocity"][settled][:, fluid], axis=-1)
+    pos = result.frames["position"][settled][:, fluid]
+    penetrations = int(np.sum((pos[..., 0] < 0) | (pos[..., 0] > width) | (pos[..., 1] < 0)))
+    ref_speed = math.sqrt(g * H)
+    return dict(l0=l0, width=width, height=H, t_end=t_end, settle=settle,
+                simulated_s=float(result.times[-1]) if len(result.times) else 0.0,
+                particles=int(len(kind)), fluid=int(fluid.sum()), dt=float(scene.params.dt),
+                bottom_pressure_mean=float(ratio.mean()), bottom_pressure_std=float(ratio.std()),
+                spurious_speed_max=float(speed.max()), spurious_speed_rms=float(np.sqrt((speed**2).mean())),
+                spurious_speed_max_over_sqrt_gH=float(speed.max() / ref_speed), wall_penetrations=penetrations,
+                all_finite=bool(np.isfinite(result.frames["position"]).all() and np.isfinite(result.frames["pressure"]).all()),
+                wall_s=result.wall_time, cg_iterations_mean=float(np.mean(result.diagnostics["cg_iterations_mean"])),
+                error=error)
+
+
+def rows_of(data: dict) -> list[list]:
+    penetrations = data["wall_penetrations"]
+    return [["mean bottom pressure / rho g (H-y)", data["bottom_pressure_mean"], "within 0.98-1.02",
+             abs(data["bottom_pressure_mean"] - 1) < 0.02],
+            ["std over time / rho g (H-y)", data["bottom_pressure_std"], "< 0.02", data["bottom_pressure_std"] < 0.02],
+            ["max spurious speed / sqrt(gH)", data["spurious_speed_max_over_sqrt_gH"], "< 0.01",
+             data["spurious_speed_max_over_sqrt_gH"] < 0.01],
+            ["RMS spurious speed (m/s)", data["spurious_speed_rms"], "", ""],
+            ["wall penetrations (particle-frames)", penetrations, "0", penetrations == 0]]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--l0", type=float, default=0.005)
@@ -31,44 +75,15 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     args = ap.parse_args()
     import jaxmps
-    from jaxmps import observables as obs
     from jaxmps.cli import parse_sets
-    from jaxmps.rollout import SimulationError, simulate
 
     options = parse_sets("hydrostatic", args.set)
     scene = jaxmps.build_scene("hydrostatic", l0=args.l0, width=args.width, height=args.height, **options)
-    kind = np.asarray(scene.state.kind)
-    error = None
-    try:
-        result = simulate(scene, t_end=args.t_end, frame_dt=0.05, progress=True)
-    except SimulationError as e:
-        result, error = e.result, str(e)
-    settled = result.times >= args.settle
-    g, H, rho = 9.81, args.height, float(scene.params.rho)
-    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
-                                args.l0, H, rho, g)
-    fluid = kind == jaxmps.FLUID
-    speed = np.linalg.norm(result.frames["velocity"][settled][:, fluid], axis=-1)
-    pos = result.frames["position"][settled][:, fluid]
-    penetrations = int(np.sum((pos[..., 0] < 0) | (pos[..., 0] > args.width) | (pos[..., 1] < 0)))
-    ref_speed = math.sqrt(g * H)
-    data = dict(l0=args.l0, width=args.width, height=args.height, t_end=args.t_end, settle=args.settle,
-                particles=int(len(kind)), fluid=int(fluid.sum()), dt=float(scene.params.dt), options=options,
-                bottom_pressure_mean=float(ratio.mean()), bottom_pressure_std=float(ratio.std()),
-                spurious_speed_max=float(speed.max()), spurious_speed_rms=float(np.sqrt((speed**2).mean())),
-                spurious_speed_max_over_sqrt_gH=float(speed.max() / ref_speed), wall_penetrations=penetrations,
-                wall_s=result.wall_time, cg_iterations_mean=float(np.mean(result.diagnostics["cg_iterations_mean"])),
-                error=error)
-    rows = [["mean bottom pressure / rho g (H-y)", data["bottom_pressure_mean"], "within 0.98-1.02",
-             abs(data["bottom_pressure_mean"] - 1) < 0.02],
-            ["std over time / rho g (H-y)", data["bottom_pressure_std"], "< 0.02", data["bottom_pressure_std"] < 0.02],
-            ["max spurious speed / sqrt(gH)", data["spurious_speed_max_over_sqrt_gH"], "< 0.01",
-             data["spurious_speed_max_over_sqrt_gH"] < 0.01],
-            ["RMS spurious speed (m/s)", data["spurious_speed_rms"], "", ""],
-            ["wall penetrations (particle-frames)", penetrations, "0", penetrations == 0]]
+    data = dict(measure(scene, args.t_end, args.settle), options=options)
     notes = (f"{data['fluid']} fluid particles, {args.width} x {args.height} m at l0 = {args.l0} m, dt = {data['dt']:.3g} s, "
-             f"{args.t_end} s simulated, statistics over t >= {args.settle} s. " + (f"Run error: {error}" if error else ""))
-    common.write("still_water", data, ["figure", "value", "target", "passed"], rows, notes)
+             f"{args.t_end} s simulated, statistics over t >= {args.settle} s. "
+             + (f"Run error: {data['error']}" if data["error"] else ""))
+    common.write("still_water", data, ["figure", "value", "target", "passed"], rows_of(data), notes)
 
 
 if __name__ == "__main__":
