@@ -177,7 +177,8 @@ def repose_fit(position, kind, l0: float, band=(0.2, 0.8), bin_width=None, flank
 
     Returns:
         one dict per flank with at least 3 surface points in the band: ``side``, ``angle_deg``,
-        ``slope``, ``intercept`` (height = slope·x + intercept, m) and ``x_range`` of the fitted bins.
+        ``slope``, ``intercept`` (height = slope·x + intercept, m), ``x_range`` of the fitted bins and
+        ``wrong_tilt`` (the fit falls towards the crest: its angle is 0, not ``atan|slope|``).
     """
     pos = np.asarray(position, float)
     m = moving_mask(kind) & (pos[:, -1] > -0.5 * l0)
@@ -193,7 +194,11 @@ def repose_fit(position, kind, l0: float, band=(0.2, 0.8), bin_width=None, flank
         inband = sel & (top >= band[0] * h) & (top <= band[1] * h)
         if inband.sum() >= 3:
             slope, intercept = np.polyfit(xc[inband], top[inband], 1)
-            fits.append(dict(side=side, angle_deg=math.degrees(math.atan(abs(slope))), slope=float(slope),
+            # A flank rises towards the crest; a fit that tilts the other way (a saw-tooth or concave
+            # top) is no slope at all and counts as 0 degrees, not as |slope|.
+            rise = slope if side == "left" else -slope
+            fits.append(dict(side=side, angle_deg=math.degrees(math.atan(max(rise, 0.0))), slope=float(slope),
+                             wrong_tilt=bool(rise < 0),
                              intercept=float(intercept),
                              x_range=(float(xc[inband].min()), float(xc[inband].max()))))
     return fits
@@ -218,7 +223,9 @@ def repose_angle_soft(position, kind, l0: float, x_range, band=(0.2, 0.8), tau=N
     Surface: per column bin (width l0 over the static ``x_range``), ``h_b = tau·logsumexp(y_j / tau)`` over particles with a smooth bin membership
     (logistic in ``x`` with width ``l0/50``, sharp enough that a higher particle one bin away does not leak into the soft-max). Band: smooth weights ``σ((h_b - band[0] H)/s)·σ((band[1] H - h_b)/s)``
     with ``H`` the soft crest height; the flanks are split at the soft-argmax of ``h_b``. The slope is a
-    weighted least-squares fit per flank; the angle is the mean of ``atan|slope|`` over the flanks.
+    weighted least-squares fit per flank; the angle is the mean over the flanks of ``atan`` of the flank's
+    rise towards the crest, smoothly clipped at 0 (a flank tilting the wrong way reads 0°, as in the
+    robust version).
 
     Args:
         position: ``[n, dim]`` (jax array).
@@ -262,7 +269,10 @@ def repose_angle_soft(position, kind, l0: float, x_range, band=(0.2, 0.8), tau=N
         xm = jnp.sum(w * centres) / (sw + 1e-12)
         hm = jnp.sum(w * h) / (sw + 1e-12)
         slope = jnp.sum(w * (centres - xm) * (h - hm)) / (jnp.sum(w * (centres - xm) ** 2) + 1e-12)
-        angles.append(jnp.degrees(jnp.arctan(jnp.sqrt(slope**2 + 1e-12))))
+        # outward rise (positive on a heap's flank), smoothly clipped at 0 like the robust version's
+        # max(rise, 0): softplus with a width of 0.005 in slope (0.2 degrees at zero rise).
+        rise = -sgn * slope
+        angles.append(jnp.degrees(jnp.arctan(jax.nn.softplus(rise / 0.005) * 0.005)))
         weights.append(jnp.clip(sw - 2.0, 0.0, 1.0))  # a flank with < 3 points in the band does not count
     angles, weights = jnp.stack(angles), jnp.stack(weights)
     return jnp.sum(angles * weights) / (jnp.sum(weights) + 1e-12)

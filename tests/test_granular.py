@@ -113,6 +113,37 @@ def test_robust_and_soft_angles_agree_on_synthetic_heap(theta):
     assert abs(robust - soft) < 1.0
 
 
+def _profile_heap(top_of_x):
+    pts = []
+    for i in range(80):
+        x = (i + 0.5) * L0
+        pts += [(x, (j + 0.5) * L0) for j in range(int(max(top_of_x(x), 0) / L0))]
+    return np.array(pts)
+
+
+def test_a_flank_tilting_towards_the_crest_reads_zero_not_its_absolute_slope():
+    """Left of the crest the top *falls* towards it (a trough before a steep crest): that side is no
+    flank, and both angles count it as 0 deg instead of atan|slope|; the right flank stays 30 deg."""
+    t30 = np.tan(np.radians(30.0))
+
+    def top(x):
+        if x < 0.30:
+            return 0.09 - 0.2 * x          # falls towards the crest, inside the band
+        if x < 0.32:
+            return 0.12                    # steep step up to the crest
+        return 0.12 - (x - 0.32) * t30     # a 30 deg flank
+
+    p = _profile_heap(top)
+    k = np.full(len(p), jaxmps.SOLID)
+    fits = {f["side"]: f for f in ob.repose_fit(p, k, L0)}
+    assert fits["left"]["wrong_tilt"] and fits["left"]["angle_deg"] == 0.0
+    assert not fits["right"]["wrong_tilt"] and abs(fits["right"]["angle_deg"] - 30.0) < 1.5
+    robust = ob.repose_angle_deg(p, k, L0)
+    soft = float(ob.repose_angle_soft(jnp.asarray(p, jnp.float32), k, L0, (0.0, 0.8)))
+    assert abs(robust - 15.0) < 1.0  # mean of 0 and 30, not of 11 and 30
+    assert abs(robust - soft) < 1.0
+
+
 def test_soft_angle_gradient_is_finite():
     p = jnp.asarray(_synthetic_heap(20.0, np.random.default_rng(3)), jnp.float32)
     k = np.full(p.shape[0], jaxmps.SOLID)
