@@ -145,8 +145,16 @@ def main():
     for r, flag in zip(ok, front_flags):
         r["pareto"] = flag
     convergence = self_convergence(ok)
-    good = sorted((r for r in ok if r["pareto"] and r["front_error_ko_mps"] <= 0.05), key=lambda r: r["wall_s"])
-    recommended = label(good[0]) if good else None
+    # The front is the leading particle: runs that differ only in solver round-off (CG tolerance
+    # <= 1e-5, either precision, at the base resolution, Courant number and source) scatter by this
+    # much near the far wall. Differences below it are not resolved by this metric.
+    same = [r["front_error_ko_mps"] for r in ok if r["cg_tol"] <= 1e-5 and r["l0"] == BASE["l0"]
+            and r["courant"] == BASE["courant"] and r["pressure_source"] == BASE["pressure_source"]]
+    noise = float(max(same) - min(same)) if len(same) >= 2 else float("nan")
+    best = min(r["front_error_ko_mps"] for r in ok)
+    within = sorted((r for r in ok if r["front_error_ko_mps"] <= best + (noise if np.isfinite(noise) else 0.0)),
+                    key=lambda r: r["wall_s"])
+    recommended = label(within[0]) if within else None
     rows = [[label(r), r.get("particles", ""), r.get("dt", ""), r.get("steps", ""), r.get("cg_iterations_mean", ""),
              r["wall_s"], r["front_error_ko_mps"], r.get("front_rms_rel_martin_moyce", ""),
              "yes" if r.get("pareto") else "", r.get("error") or ""] for r in runs]
@@ -159,9 +167,14 @@ def main():
                      f"l0 = {convergence['finest_l0'] * 1e3:g} mm run falls with slope {convergence['slope_self']:.2f} "
                      f"in log l0; its distance to K&O's MPS curve with slope {convergence['slope_vs_ko_mps']:.2f} "
                      "(K&O's curve is itself an l0 = 5 mm-class MPS result, not the converged solution).")
+    if np.isfinite(noise):
+        notes.append(f"Noise floor of the metric: the {len(same)} runs at the base settings with CG tolerance <= 1e-5 "
+                     f"(float32 and float64) scatter over {min(same):.4f}-{max(same):.4f} L ({noise:.4f} L); the "
+                     "front is one leading particle, and the runs part near the far wall (T > 2.5).")
     if recommended:
-        notes.append(f"Cheapest Pareto run within 0.05 L of K&O's MPS curve: {recommended}.")
-    data = dict(t_end=T_END, quick=args.quick, runs=runs, convergence=convergence, recommended=recommended)
+        notes.append(f"Cheapest run within that floor of the best error ({best:.4f} L): {recommended}.")
+    data = dict(t_end=T_END, quick=args.quick, runs=runs, convergence=convergence, recommended=recommended,
+                noise_floor=noise, best_error=best)
     header = ["run", "particles", "dt (s)", "steps", "CG it/step", "wall (s)", "mean abs dZ vs K&O MPS",
               "RMS rel vs M&M", "Pareto", "error"]
     common.write("accuracy_cost", data, header, rows, "\n\n".join(notes))

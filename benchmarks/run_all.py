@@ -28,11 +28,15 @@ QUICK = [
     ("scene_skipping.py", []),
     ("stacking_cost.py", []),
     ("slope_stability.py", ["--t-end", "0.2"]),
+    ("accuracy_cost.py", ["--quick"]),
+    ("stability.py", ["--quick"]),
+    ("roofline.py", ["--quick"]),
 ]
 FULL = [
     ("dam_break.py", []), ("scaling.py", []), ("still_water.py", ["--t-end", "20"]), ("sweep_throughput.py", []),
     ("scene_skipping.py", []), ("stacking_cost.py", []), ("slope_stability.py", []), ("repose_angle.py", []),
     ("gradient_cost.py", []), ("calibration_baseline.py", []), ("ensemble_size.py", []),
+    ("accuracy_cost.py", []), ("stability.py", []), ("roofline.py", []), ("peers.py", []),
 ]
 
 
