@@ -331,6 +331,7 @@ class CalibrationResult:
         identifiability: the verdict (see :func:`identifiability`).
         converged: the residual met the tolerance.
         verification: ensemble-mean observables re-simulated with fresh perturbations (if run).
+        stop_reason: why an unconverged fit stopped (empty when it converged).
     """
 
     fitted: dict
@@ -348,6 +349,7 @@ class CalibrationResult:
     settings: dict
     parameters: dict = dataclasses.field(default_factory=dict)
     verification: dict | None = None
+    stop_reason: str = ""
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -355,7 +357,10 @@ class CalibrationResult:
 
 def _broyden(J, dr, step):
     """Broyden's rank-one update of the Jacobian ``J`` so that it maps ``step`` to the observed ``dr``."""
-    return J + np.outer(dr - J @ step, step) / (step @ step)
+    size = step @ step
+    if not size > 0:
+        return J  # no step, nothing measured
+    return J + np.outer(dr - J @ step, step) / size
 
 
 def _report(it, loss, theta, fit, grad, mean, observables, stream):
@@ -460,6 +465,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
     stream = sys.stderr
     history = []
     converged = False
+    stalled = ""
 
     def evaluate(zv, with_jacobian=True):
         theta = theta_of(zv)
@@ -504,6 +510,12 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
             if it == max_iter - 1:
                 break
             JtJ = J.T @ J
+            if not np.any(np.abs(grad_z) > 0):
+                # the observables stopped responding (a plateau, e.g. an angle of 0 where the
+                # column no longer collapses): no step can be taken from here
+                stalled = (f"the observables {observables} do not respond to {fit} near "
+                           f"{dict(zip(fit, theta.tolist()))} (zero Jacobian): start elsewhere")
+                break
             accepted = False
             for _ in range(6):
                 A = JtJ + damping * (np.diag(np.diag(JtJ)) + 1e-12 * np.eye(len(fit)))
@@ -575,6 +587,8 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         history=history, iterations=len(history), evaluations=objective.evaluations,
         member_rollouts=objective.member_rollouts, wall_time_s=time.perf_counter() - t0, identifiability=verdict,
         converged=converged, parameters=dict(last["parameters"]),
+        stop_reason="" if converged else (stalled or ("no step reduced the loss" if len(history) < max_iter
+                                                       else f"reached max_iter={max_iter}")),
         settings=dict(scene=scene_name, scene_options={k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                                                        for k, v in scene_options.items()},
                       t_end=t_end, n_steps=n_steps, members=members, amplitude=amplitude, seed=seed, method=method,
@@ -592,7 +606,8 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
     if progress:
         print(f"[calibrate] {'converged' if converged else 'stopped'} after {result.iterations} iterations, "
               f"{result.evaluations} evaluations ({result.member_rollouts} member rollouts), "
-              f"{result.wall_time_s:.1f} s: {fitted}; {verdict['message']}", file=stream, flush=True)
+              f"{result.wall_time_s:.1f} s: {fitted}; {verdict['message']}"
+              + (f"; {result.stop_reason}" if result.stop_reason else ""), file=stream, flush=True)
     return result
 
 

@@ -134,3 +134,15 @@ def test_secant_jacobian_recovers_mu_without_differentiating(target_runout):
     assert result.history[0]["jacobian"] == "finite difference"
     with pytest.raises(ValueError, match="jacobian"):
         calibrate("granular-collapse", {"runout_m": target_runout}, ["mu"], jacobian="numeric", **SMALL)
+
+
+
+def test_broyden_update_without_a_step_keeps_the_jacobian():
+    """A zero step measures nothing: the update must return J unchanged, not 0/0 (which crashed lstsq
+    when a secant angle fit reached a plateau where the angle stayed 0)."""
+    from jaxmps.calibrate import _broyden
+
+    J = np.array([[2.0]])
+    assert np.array_equal(_broyden(J, np.zeros(1), np.zeros(1)), J)
+    updated = _broyden(J, np.array([1.0]), np.array([1.0]))
+    assert np.allclose(updated @ np.array([1.0]), [1.0])  # maps the step to the observed change
