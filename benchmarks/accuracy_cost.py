@@ -47,42 +47,23 @@ def grid(quick: bool) -> list[dict]:
 
 
 def worker(config: dict) -> dict:
-    """One dam-break run in this process; returns its cost and front errors."""
-    import jax
-
-    if config["float64"]:
-        jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
+    """One dam-break run in this process (``dam_break.run``); returns its cost and front errors."""
+    import dam_break
     import jaxmps
-    from jaxmps import observables as obs
-    from jaxmps.rollout import SimulationError, simulate
 
     l0 = config["l0"]
     probe = jaxmps.build_scene("dam-break", l0=l0)
     dt = config["courant"] * l0 / probe.info["speed_scale"] * (1 - 1e-6)  # C = 0.4 sits on the input limit
-    scene = jaxmps.build_scene("dam-break", l0=l0, dt=dt, cg_tol=config["cg_tol"],
-                               pressure_source=config["pressure_source"],
-                               dtype=jnp.float64 if config["float64"] else jnp.float32)
-    frame_dt = 0.0025
-    error = None
-    try:
-        result = simulate(scene, t_end=T_END, frame_dt=frame_dt, progress=False)
-    except SimulationError as e:
-        result, error = e.result, str(e).splitlines()[0]
-    kind = np.asarray(scene.state.kind)
-    report = obs.dam_break_report(result.times, result.frames["position"], kind, l0, scene.info["column_width"],
-                                  tank_width=scene.info["tank_size"][0])
-    steps = int(result.n_steps)
-    return dict(config, dt=dt, particles=int(len(kind)), steps=steps, error=error,
-                wall_s=float(result.wall_time + result.compile_time), compile_plus_first_chunk_s=float(result.compile_time),
-                simulated_s=float(result.times[-1]) if len(result.times) else 0.0,
-                cg_iterations_mean=float(np.mean(result.diagnostics["cg_iterations_mean"])),
-                cg_residual_max=float(np.max(result.diagnostics["cg_residual_max"]))
-                if "cg_residual_max" in result.diagnostics else None,
-                front_error_ko_mps=report["vs_koshizuka_oka_mps"]["mean_abs"],
-                front_rms_rel_martin_moyce=report["vs_martin_moyce"]["rms_relative"],
-                T=report["T"], Z=report["Z"])
+    r = dam_break.run(l0, T_END, config["float64"], dt=dt, cg_tol=config["cg_tol"],
+                      pressure_source=config["pressure_source"])
+    front = r["front"]
+    return dict(config, dt=dt, particles=r["particles"], steps=r["steps"],
+                error=r["error"].splitlines()[0] if r["error"] else None,
+                wall_s=r["wall_s_after_compile"] + r["compile_plus_first_chunk_s"],
+                compile_plus_first_chunk_s=r["compile_plus_first_chunk_s"], simulated_s=r["simulated_s"],
+                cg_iterations_mean=r["cg_iterations_mean"],
+                front_error_ko_mps=front["vs_koshizuka_oka_mps"]["mean_abs"],
+                front_rms_rel_martin_moyce=front["vs_martin_moyce"]["rms_relative"], T=front["T"], Z=front["Z"])
 
 
 def pareto(points: list[tuple[float, float]]) -> list[bool]:
