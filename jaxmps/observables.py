@@ -127,7 +127,7 @@ def bottom_pressure(position, pressure, kind, l0: float, water_depth: float, rho
         ``[F]`` ratio of measured to hydrostatic pressure.
     """
     pos, p = np.asarray(position), np.asarray(pressure)
-    m = moving_mask(kind)[None] & (pos[..., -1] < l0)
+    m = moving_mask(kind)[None] & (pos[..., -1] < l0) & (pos[..., -1] > -0.5 * l0)  # not what fell out
     y = np.where(m, pos[..., -1], 0).sum(1) / np.maximum(m.sum(1), 1)
     mean_p = np.where(m, p, 0).sum(1) / np.maximum(m.sum(1), 1)
     return mean_p / (rho * abs(g) * (water_depth - y))

@@ -162,6 +162,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
                 cg_residual_max=float(np.max(d["cg_residual_max"])) if len(result.times) else None,
                 courant_max=float(np.max(d["courant_max"])) if len(result.times) else None,
                 max_pressure=float(np.max(d["max_pressure"])) if len(result.times) else None,
+                # particles that left the domain box and were frozen outside it (see jaxmps.step)
+                escaped_particles=int(d["n_escaped"][-1]) if len(result.times) else None,
             ),
             observables=scene_observables(scene, result.times, result.frames) if result.frames else {},
         )

@@ -79,6 +79,7 @@ class FrameDiagnostics:
     max_pressure: jax.Array
     n_surface: jax.Array
     flags: jax.Array
+    n_escaped: jax.Array
 
 
 def _advance(step_fn, carry: Carry, params, n_steps):
@@ -103,6 +104,7 @@ def _summarise(d: StepDiagnostics) -> FrameDiagnostics:
         max_pressure=jnp.max(d.max_pressure),
         n_surface=d.n_surface[-1],
         flags=jnp.bitwise_or.reduce(d.flags),
+        n_escaped=d.n_escaped[-1],
     )
 
 
@@ -313,8 +315,10 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                 on_chunk(carry, frame_index)
             if bar is not None:
                 bar.n = round(frame_index * steps_per_frame * dt, 6)
+                escaped = int(kept_diag["n_escaped"][-1]) if len(kept_diag["n_escaped"]) else 0
                 bar.set_postfix_str(f"CG {float(np.mean(kept_diag['cg_iterations_mean'])):.0f} it, "
-                                    f"max|u| {float(np.max(kept_diag['max_speed'])):.2f} m/s")
+                                    f"max|u| {float(np.max(kept_diag['max_speed'])):.2f} m/s"
+                                    + (f", {escaped} escaped" if escaped else ""))
                 bar.refresh()
             if stop_when is not None and stop_when(carry.state, np.concatenate(all_times), _stack(all_diag)):
                 stopped = True

@@ -9,7 +9,12 @@ Order of operations (Koshizuka & Oka 1996, §3):
 1. explicit: ``u* = u + dt (g + ν∇²u [fluid] + a_friction [solid])``, ``r* = r + dt u*``;
 2. collision of too-close pairs at ``r*``;
 3. number density ``n*`` at ``r*``, free surface, pressure equation, CG solve;
-4. projection: ``u = u* - dt/ρ ∇P``, ``r = r* - dt² /ρ ∇P``.
+4. projection: ``u = u* - dt/ρ ∇P``, ``r = r* - dt² /ρ ∇P``;
+5. escape: a moving particle that ends the step outside the domain box leaves the
+   simulation. It is parked ``far`` (beyond every radius) outside the face it
+   crossed and frozen there; a particle outside the box is never moved and never
+   takes part in any equation, so fluid that splashes out of an open tank cannot
+   fall for ever and trip the Courant guard, or pile into jax-md's boundary cells.
 """
 
 from __future__ import annotations
@@ -56,6 +61,8 @@ class StepDiagnostics:
             virtual-particle deficit under ``free_surface="virtual"``).
         max_pressure: ``[]`` largest pressure (Pa).
         flags: ``[]`` int error bits (NEIGHBOR_OVERFLOW | NONFINITE | COURANT).
+        n_escaped: ``[]`` int, particles outside the domain box after the step (left the
+            simulation; frozen where they were parked).
     """
 
     cg_iterations: jax.Array
@@ -65,6 +72,26 @@ class StepDiagnostics:
     n_surface: jax.Array
     max_pressure: jax.Array
     flags: jax.Array
+    n_escaped: jax.Array
+
+
+def outside_domain(position: jax.Array, spec: SolverSpec) -> jax.Array:
+    """``[n]`` bool: the particle lies outside the domain box ``[domain_lo, domain_hi]``."""
+    lo = jnp.asarray(spec.domain_lo, position.dtype)
+    hi = jnp.asarray(spec.domain_hi, position.dtype)
+    return jnp.any((position < lo) | (position > hi), axis=-1)
+
+
+def park_outside(position: jax.Array, spec: SolverSpec, distance: float) -> jax.Array:
+    """Moves every coordinate beyond the domain box a further ``distance`` past its face → ``[n, dim]``.
+
+    A parked particle is further than ``distance`` from every particle inside the box, so
+    with ``distance`` beyond the largest radius it has no neighbours in true coordinates;
+    jax-md's clipped box coordinates keep it on the face it crossed (no pile-up in a corner).
+    """
+    lo = jnp.asarray(spec.domain_lo, position.dtype)
+    hi = jnp.asarray(spec.domain_hi, position.dtype)
+    return jnp.where(position < lo, lo - distance, jnp.where(position > hi, hi + distance, position))
 
 
 def particle_mass(spec: SolverSpec, rho) -> jax.Array:
@@ -139,8 +166,8 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         capacity = params.mu * params.dt / particle_mass(spec, params.rho) * pair_load * w_contact / crossing
         return pairwise_friction(velocity, solid, static, geometry, w_contact, capacity, spec.friction_sweeps)
 
-    def explicit_acceleration(state, geometry, carries_pressure_j, params, rows):
-        kind = state.kind[:rows]
+    def explicit_acceleration(state, kind_all, geometry, carries_pressure_j, params, rows):
+        kind = kind_all[:rows]
         acc = jnp.broadcast_to(params.gravity, (rows, spec.dim))
         needs_lap = spec.viscosity or (spec.friction != "none" and spec.friction_stage == "explicit")
         if needs_lap:
@@ -150,16 +177,20 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 visc = viscous_acceleration(state.velocity, geometry, w_lap, params.nu, n0_lap, lam)
                 acc = acc + jnp.where((kind == FLUID)[:, None], visc, 0.0)
         if spec.friction != "none" and spec.friction_stage == "explicit":
-            acc = acc + friction(state.velocity, state.position, state.pressure[:rows], state.kind, geometry, w_lap,
+            acc = acc + friction(state.velocity, state.position, state.pressure[:rows], kind_all, geometry, w_lap,
                                  params, rows)
         return acc
 
     def step(state: ParticleState, nbrs, params):
         n = state.position.shape[0]
         rows = n - spec.n_dummy  # particles that own an equation; trailing dummies only count in n_i
-        kind = state.kind[:rows]
+        # Particles outside the box have left the simulation: inside the step they count as dummies,
+        # which they cannot touch from where they are parked (never moved, in no equation, no load).
+        gone_all = outside_domain(state.position, spec)
+        kind_all = jnp.where(gone_all, DUMMY, state.kind)
+        kind = kind_all[:rows]
         moving = kind <= SOLID
-        carries_pressure = state.kind != DUMMY
+        carries_pressure = kind_all != DUMMY
         dt, rho = params.dt, params.rho
         position, velocity = state.position[:rows], state.velocity[:rows]
 
@@ -173,7 +204,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             n_start = number_density(pair_weights(geometry0, r_density))
         if spec.viscosity or (spec.friction != "none" and spec.friction_stage == "explicit"):
             carries_j0 = carries_pressure.at[geometry0.idx].get(mode="promise_in_bounds")
-            acc = explicit_acceleration(state, geometry0, carries_j0, params, rows)
+            acc = explicit_acceleration(state, kind_all, geometry0, carries_j0, params, rows)
         else:
             acc = jnp.broadcast_to(params.gravity, (rows, spec.dim))
         u_star = jnp.where(moving[:, None], velocity + dt * acc, 0.0)
@@ -244,12 +275,12 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             # Static friction against this step's sliding: applied to the projected velocities, so it can
             # cancel what gravity and pressure did in the same step (and never more: the cap).
             w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
-            a_f = friction(_pad_rows(velocity, n), full_r_star, p, state.kind, geometry, w_lap_f, params, rows)
+            a_f = friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, w_lap_f, params, rows)
             velocity = velocity + dt * a_f
             position = position + dt * dt * a_f
         elif spec.friction != "none" and spec.friction_stage == "implicit":
             with jax.named_scope("friction"):
-                solid = state.kind == SOLID
+                solid = kind_all == SOLID
                 w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
                 budget = params.mu * normal_force(full_r_star, p, solid, params, rows) * dt / particle_mass(spec, rho)
                 du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap_f, budget,
@@ -258,9 +289,15 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "pairwise":
             with jax.named_scope("friction"):
-                du = contact_friction(_pad_rows(velocity, n), full_r_star, p, state.kind, geometry, params, rows)
+                du = contact_friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, params, rows)
                 velocity = velocity + du
                 position = position + dt * du
+
+        # 5. escape: park what left the box this step beyond every radius, at rest
+        escaped = moving & outside_domain(position, spec)  # [rows]
+        position = jnp.where(escaped[:, None], park_outside(position, spec, far), position)
+        velocity = jnp.where(escaped[:, None], 0.0, velocity)
+        p_full = _pad_rows(jnp.where(escaped, 0.0, p), n)
 
         finite = jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(velocity)) & jnp.all(jnp.isfinite(p))
         error = error | jnp.where(finite, 0, NONFINITE) | jnp.where(courant > spec.courant_max, COURANT, 0)
@@ -280,6 +317,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             n_surface=jnp.sum((missing > 0) if spec.free_surface == "virtual" else (surface & moving)),
             max_pressure=jnp.max(p),
             flags=error.astype(jnp.int32),
+            n_escaped=jnp.sum(gone_all[:rows] | escaped),
         )
         return new_state, nbrs, diagnostics
 

@@ -67,3 +67,37 @@ def test_second_run_of_a_scene_does_not_recompile():
     again = simulate(scene, t_end=0.04, frame_dt=0.01, progress=False)
     assert physics.traced_terms["viscosity"] == 0  # nothing was traced again
     assert again.n_steps > 0
+
+
+def _with_extra_particle(scene, position):
+    """``scene`` with one more fluid particle at ``position``, stored first (moving rows come first)."""
+    from jaxmps.state import FLUID, make_state
+
+    s = scene.state
+    pos = np.concatenate([np.asarray([position], np.asarray(s.position).dtype), np.asarray(s.position)])
+    kind = np.concatenate([[FLUID], np.asarray(s.kind)])
+    state = make_state(pos, kind, dtype=s.position.dtype)
+    new = scene.__class__(scene.name, state, scene.spec, scene.params, scene.info)
+    jaxmps.validation.validate_scene(new)
+    return new
+
+
+def test_a_particle_that_leaves_the_domain_is_frozen_outside_and_touches_nothing(x64):
+    # A drop released beside the tank, in the margin beyond its dummy layers, falls out through the bottom
+    # of the domain after 0.24 s. Left to fall it would pass the Courant guard (0.5) at 0.5 s; instead it is
+    # parked outside the box at rest, and the flow in the tank is the same as without it.
+    scene = _small_dam(dtype=jnp.float64, cg_tol=1e-12)
+    l0 = scene.spec.l0
+    x_drop = scene.info["tank_size"][0] + 5 * l0  # 3.5 l0 from the outer wall row: out of every radius
+    with_drop = simulate(_with_extra_particle(scene, (x_drop, 0.15)), t_end=0.6, frame_dt=0.05, progress=False)
+    alone = simulate(scene, t_end=0.6, frame_dt=0.05, progress=False)
+    escaped = with_drop.diagnostics["n_escaped"]
+    times = with_drop.times
+    assert np.all(escaped[times < 0.2] == 0) and np.all(escaped[times > 0.3] == 1)
+    drop = with_drop.frames["position"][:, 0]
+    lo = np.asarray(scene.spec.domain_lo)
+    assert drop[-1, 1] < lo[1] - scene.spec.cutoff  # parked beyond every radius of the box
+    np.testing.assert_array_equal(drop[times > 0.3], np.broadcast_to(drop[-1], drop[times > 0.3].shape))
+    np.testing.assert_array_equal(with_drop.state.velocity[0], 0.0)
+    assert float(np.max(with_drop.diagnostics["courant_max"])) < scene.spec.courant_max
+    np.testing.assert_allclose(with_drop.frames["position"][:, 1:], alone.frames["position"], atol=1e-9)
