@@ -110,9 +110,13 @@ def impact(l0, t_end):
     fluid = kind == jaxmps.FLUID
     width, height = scene.info["tank_size"]
     pos = result.frames["position"][:, fluid]
-    # "left the tank": through a wall (x < 0, x > width, y < 0), or above the wall tops and outside them
-    through = (pos[..., 0] < -0.5 * l0) | (pos[..., 0] > width + 0.5 * l0) | (pos[..., 1] < -0.5 * l0)
-    escaped_final = int(through[-1].sum())
+    # Outside the tank at the end: either over the wall tops (a splash; once out of the domain box the
+    # solver parks it at rest, see jaxmps.step) or through a wall (a particle that never rose above the
+    # wall tops, a boundary failure).
+    outside = (pos[-1, :, 0] < -0.5 * l0) | (pos[-1, :, 0] > width + 0.5 * l0) | (pos[-1, :, 1] < -0.5 * l0)
+    was_above = np.any(pos[..., 1] > height, axis=0)
+    escaped_final = int((outside & ~was_above).sum())
+    over_the_top = int((outside & was_above).sum())
     above = int((pos[-1][:, 1] > height).sum())
     p_fluid = result.frames["pressure"][:, fluid]
     rho, g, H = float(scene.params.rho), 9.81, scene.info["column_height"]
@@ -120,6 +124,8 @@ def impact(l0, t_end):
                 max_pressure_pa=float(p_fluid.max()), max_pressure_over_rho_g_H=float(p_fluid.max() / (rho * g * H)),
                 max_frame_pressure_diag_pa=float(np.max(result.diagnostics["max_pressure"])),
                 escaped_through_walls_final=escaped_final, above_wall_tops_final=above,
+                left_over_wall_tops_final=over_the_top,
+                left_domain_final=int(result.diagnostics["n_escaped"][-1]) if len(result.times) else 0,
                 frames_finite=bool(np.isfinite(pos).all()), wall_s=result.wall_time)
 
 
@@ -192,6 +198,8 @@ def main():
     rows.append(["5 particles through a wall (final frame)", im["escaped_through_walls_final"], "0",
                  im["escaped_through_walls_final"] == 0])
     rows.append(["5 particles above the wall tops (final frame)", im["above_wall_tops_final"], "(figure)", ""])
+    rows.append(["5 particles that splashed out over the wall tops / left the domain (final frame)",
+                 f"{im['left_over_wall_tops_final']} / {im['left_domain_final']}", "(figure)", ""])
 
     passed = sum(1 for r in rows if r[3] is True)
     graded = sum(1 for r in rows if isinstance(r[3], bool))
