@@ -363,6 +363,29 @@ def _broyden(J, dr, step):
     return J + np.outer(dr - J @ step, step) / size
 
 
+PROBE_STEPS = (0.1, 0.2, 0.4, 0.8, 1.6)  # in the unconstrained coordinate: factors e^±0.1 ... e^±1.6
+
+
+def _probe(loss_at: Callable, z: np.ndarray, loss: float, steps: Sequence[float] = PROBE_STEPS):
+    """Searches out of a plateau where the observables do not respond (zero Jacobian).
+
+    Tries ``z ± s e_k`` for each parameter ``k`` and growing ``s`` in ``steps`` (down
+    first), and returns the first point whose loss is lower, as ``(z_new, value)`` with
+    ``value = loss_at(z_new)``; ``None`` when no probe reduced the loss. ``loss_at(z)``
+    returns a tuple whose last entry is the loss. At most ``2 · len(steps) · len(z)``
+    evaluations.
+    """
+    for size in steps:
+        for k in range(len(z)):
+            for sign in (-1.0, 1.0):
+                cand_z = np.array(z, float)
+                cand_z[k] += sign * size
+                value = loss_at(cand_z)
+                if value[-1] < loss:
+                    return cand_z, value
+    return None
+
+
 def _report(it, loss, theta, fit, grad, mean, observables, stream):
     params = "  ".join(f"{n}={v:.5g}" for n, v in zip(fit, theta))
     values = "  ".join(f"{o}={m:.4g}" for o, m in zip(observables, mean))
@@ -478,9 +501,10 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         J = (jac / scale[:, None]) * dtheta_dz(zv)[None, :]  # ∂r/∂z
         return theta, mean, r, J, float(0.5 * r @ r)
 
-    def secant_start(zv):
-        """Value at ``zv`` and a forward-difference Jacobian (one value per parameter, step 0.1 in z)."""
-        theta, mean, r, _, loss = evaluate(zv, with_jacobian=False)
+    def secant_start(zv, value=None):
+        """Value at ``zv`` (unless given, from ``evaluate``) and a forward-difference Jacobian (one
+        value per parameter, step 0.1 in z)."""
+        theta, mean, r, _, loss = evaluate(zv, with_jacobian=False) if value is None else value
         J = np.zeros((len(r), len(zv)))
         for k in range(len(zv)):
             dz = np.zeros(len(zv))
@@ -496,6 +520,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         secant_only = jacobian == "secant"
         theta, mean, r, J, loss = secant_start(z) if secant_only else evaluate(z)
         damping = 1e-3
+        probed = False  # the last move was a plateau probe (one probe per plateau)
         jacobian_source = "finite difference" if secant_only else "rollout"
         for it in range(max_iter):
             grad_z = J.T @ r
@@ -511,13 +536,14 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                 break
             JtJ = J.T @ J
             if not np.any(np.abs(grad_z) > 0):
-                # the observables stopped responding (a plateau, e.g. an angle of 0 where the
-                # column no longer collapses): no step can be taken from here
-                stalled = (f"the observables {observables} do not respond to {fit} near "
-                           f"{dict(zip(fit, theta.tolist()))} (zero Jacobian): start elsewhere")
-                break
-            accepted = False
-            for _ in range(6):
+                # The observables stopped responding (a plateau, e.g. an angle of 0 where the column
+                # no longer collapses): no Gauss-Newton step can be taken from here.
+                why = f"the observables {observables} do not respond to {fit} near {dict(zip(fit, theta.tolist()))}"
+                accepted = False
+            else:
+                why = "no step reduced the loss"
+                accepted = None
+            for _ in range(6 if accepted is None else 0):
                 A = JtJ + damping * (np.diag(np.diag(JtJ)) + 1e-12 * np.eye(len(fit)))
                 step = -np.linalg.lstsq(A, grad_z, rcond=None)[0]
                 step = step * min(1.0, 1.0 / max(np.abs(step).max(), 1e-300))  # at most a factor e per iteration
@@ -545,8 +571,24 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                     accepted = True
                     break
                 damping *= 10.0
-            if not accepted:
+            if accepted:
+                probed = False
+                continue
+            # Stuck (a plateau, or the edge of one, where the response jumps): search out of it with
+            # growing steps in each direction, once, and restart the Jacobian where the loss is lower.
+            found = None if probed else _probe(lambda zv: evaluate(zv, with_jacobian=False), z, loss)
+            if found is None:
+                stalled = (f"{why}, also after a probe out of the last plateau: start elsewhere" if probed else
+                           f"{why}, and no probe up to a factor e^{PROBE_STEPS[-1]:g} either way lowered the loss: "
+                           f"start elsewhere")
                 break
+            probed = True
+            z = found[0]
+            theta, mean, r, J, loss = secant_start(z, found[1]) if secant_only else evaluate(z)
+            history[-1]["probe"] = dict(zip(fit, theta.tolist()))
+            if progress:
+                print(f"[calibrate] {why}: probed out to {dict(zip(fit, theta.tolist()))} (loss {loss:.4g})",
+                      file=stream, flush=True)
         sensitivity = J / dtheta_dz(z)[None, :] * theta[None, :]  # ∂r/∂log θ
     else:
         import optax

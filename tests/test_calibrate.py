@@ -146,3 +146,23 @@ def test_broyden_update_without_a_step_keeps_the_jacobian():
     assert np.array_equal(_broyden(J, np.zeros(1), np.zeros(1)), J)
     updated = _broyden(J, np.array([1.0]), np.array([1.0]))
     assert np.allclose(updated @ np.array([1.0]), [1.0])  # maps the step to the observed change
+
+
+def test_plateau_probe_steps_out_to_the_first_lower_loss_and_gives_up_on_a_flat_loss():
+    """Starting on a plateau (an angle that reads 0 where the column stands), the fit probes with
+    growing steps, down before up, and resumes from the first point with a lower loss."""
+    from jaxmps.calibrate import PROBE_STEPS, _probe
+
+    calls = []
+
+    def loss_at(z):
+        calls.append(float(z[0]))
+        # flat (loss 2) above z = -0.5, a valley below it
+        return (None, 2.0 if z[0] > -0.5 else (z[0] + 1.0) ** 2)
+
+    z_new, value = _probe(loss_at, np.array([0.0]), 2.0)
+    assert z_new[0] == pytest.approx(-0.8) and value[-1] == pytest.approx(0.04)
+    assert calls == pytest.approx([-0.1, 0.1, -0.2, 0.2, -0.4, 0.4, -0.8])
+    flat_calls = []
+    assert _probe(lambda z: flat_calls.append(1) or (None, 2.0), np.array([0.0, 0.0]), 2.0) is None
+    assert len(flat_calls) == 2 * len(PROBE_STEPS) * 2  # bounded: both signs, every step, every parameter
