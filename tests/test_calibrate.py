@@ -82,6 +82,26 @@ def test_solid_rollout_gradient_matches_finite_differences_float64():
             np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, atol=1e-3 * np.abs(fd).max(), err_msg=f"mu={mu}")
 
 
+def test_angle_of_repose_rollout_gradient_matches_finite_differences_float64():
+    """d(soft angle)/dμ of a slumping 30° slope (0.1 s, 2 members) against central differences.
+
+    The step is 1e-6 of μ: the angle has small jumps (collisions and surface flags switching between
+    neighbouring μ), so at μ = 0.3 a step of 1e-4 already straddles one and reads 7.0 where the
+    derivative is 0.43 (steps of 1e-7 to 1e-5 all give 0.4251). The ensemble mean's trend over wider
+    steps is what the secant Jacobian of the calibration measures; this checks the derivative itself.
+    """
+    with jax.enable_x64(True):
+        scene = jaxmps.build_scene("slope", l0=0.01, height=0.06, slope_deg=30.0, mu=0.3, dtype=jnp.float64)
+        objective = make_objective(scene, ["mu"], ["repose_angle_deg"], 0.1, members=2)
+        slopes = []
+        for mu in (0.2, 0.3, 0.4):
+            _, jac, _ = objective.jacobian(np.array([mu]))
+            fd = _central_difference(objective, mu, h=1e-6)
+            np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, err_msg=f"mu={mu}")
+            slopes.append(float(jac[0, 0]))
+        assert np.all(np.isfinite(slopes)) and max(abs(v) for v in slopes) > 0.1  # the angle does respond
+
+
 def test_forward_and_reverse_mode_agree():
     scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
     forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
