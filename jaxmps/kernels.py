@@ -46,3 +46,41 @@ def lattice_constants(dim: int, radius_ratio: float) -> tuple[float, float, int]
     n0 = float(w.sum())
     lam = float((w * r[inside] ** 2).sum() / w.sum())
     return n0, lam, int(inside.sum())
+
+
+@functools.lru_cache(maxsize=None)
+def flat_surface_ghost_table(dim: int, radius_ratio: float, beta: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Virtual-particle weights that put ``P = 0`` half a spacing above a flat free surface.
+
+    A particle ``k`` rows below a flat surface of a unit lattice (the surface half a spacing above
+    the top row, at height ``δ = k + ½`` over it) misses the neighbours with ``Δy > k``. Counted as
+    virtual neighbours at zero pressure, they make the Laplacian see ``P = 0`` at their weighted
+    mean height (1.23 spacings above the top row for r_e = 3.1), so a still column carries about
+    one spacing of extra head. Given instead the pressure extrapolated linearly to zero at the
+    surface (a ghost value, ``P_v = P_i (1 - Δy/δ)``), they add ``Σ_missing w Δy / δ · P_i`` to the
+    diagonal: the missing weight times ``κ = Σ_missing w Δy / (δ · deficit)``.
+
+    Args:
+        dim: 2 or 3.
+        radius_ratio: the Laplacian's ``r_e / l0``.
+        beta: the surface threshold: the deficit is ``β n0 - n`` (where positive).
+
+    Returns:
+        ``(deficits, kappas)``, increasing in the deficit, for the depths whose deficit is positive.
+    """
+    reach = int(np.ceil(radius_ratio))
+    offsets = np.array(list(itertools.product(range(-reach, reach + 1), repeat=dim)), float)
+    r = np.linalg.norm(offsets, axis=1)
+    inside = (r > 0) & (r < radius_ratio)
+    offsets, r = offsets[inside], r[inside]
+    w = radius_ratio / r - 1.0
+    n0 = w.sum()
+    rise = offsets[:, -1]
+    points = []
+    for k in range(reach):
+        missing = rise > k
+        deficit = w[missing].sum() - (1.0 - beta) * n0
+        if deficit > 0:
+            points.append((float(deficit), float((w[missing] * rise[missing]).sum() / ((k + 0.5) * deficit))))
+    points.sort()
+    return tuple(p[0] for p in points), tuple(p[1] for p in points)

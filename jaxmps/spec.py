@@ -17,6 +17,7 @@ GRADIENTS = ("min", "cmps")
 FRICTION_MODELS = ("none", "stacking", "pressure")
 FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise")
 FREE_SURFACES = ("virtual", "dirichlet")
+VIRTUAL_PRESSURES = ("zero", "ghost")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +48,14 @@ class SolverSpec:
             continuously instead of switching with the surface flag, and surface
             particles push on each other. ``"dirichlet"``: particles flagged as free
             surface get ``P = 0`` (Koshizuka & Oka 1996). Walls always keep the flag.
+        virtual_pressure: the pressure of ``free_surface="virtual"``'s virtual particles:
+            ``"zero"`` (default) puts ``P = 0`` at their weighted mean height, about 1.2
+            spacings above the surface row, so still water carries about one spacing of
+            extra head (+5.6 % bottom pressure at 20 rows); ``"ghost"`` gives them the
+            pressure extrapolated linearly to zero half a spacing above the surface row
+            (:func:`jaxmps.kernels.flat_surface_ghost_table`), which fixes the hydrostatic
+            pressure (0.98) but doubles still water's spurious speed and moves the dam-break
+            front further from Koshizuka & Oka's (see ``docs/model.md``).
         gradient_correction: multiply the pressure gradient by the corrective matrix
             ``C_i = (d/n0 Σ w r⊗r/|r|²)^-1`` (Khayyer & Gotoh 2011), which makes it exact
             for linear pressure fields on truncated (free-surface) neighbourhoods.
@@ -107,6 +116,7 @@ class SolverSpec:
     pressure_source: str = "mixed"
     gradient: str = "min"
     free_surface: str = "virtual"
+    virtual_pressure: str = "zero"
     gradient_correction: bool = True
     clamp_negative_pressure: bool = True
     source_gamma: float = 0.01
@@ -158,6 +168,8 @@ class SolverSpec:
             fail("gradient", self.gradient, f"choose one of {GRADIENTS}")
         if self.free_surface not in FREE_SURFACES:
             fail("free_surface", self.free_surface, f"choose one of {FREE_SURFACES}")
+        if self.virtual_pressure not in VIRTUAL_PRESSURES:
+            fail("virtual_pressure", self.virtual_pressure, f"choose one of {VIRTUAL_PRESSURES}")
         if self.friction not in FRICTION_MODELS:
             fail("friction", self.friction, f"choose one of {FRICTION_MODELS}")
         if not 0.0 <= self.source_gamma <= 1.0:

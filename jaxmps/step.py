@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from . import pressure as pressure_lib
 from .neighbors import NeighborSearch, gather, overflowed, own, pair_geometry
+from .kernels import flat_surface_ghost_table
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide
 from .physics.friction import (contact_crossing_constant, friction_acceleration, implicit_friction,
@@ -249,6 +250,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 n_lap_all = number_density(pair_weights(geometry, r_laplacian))
                 deficit = spec.surface_beta * spec.n0_laplacian - n_lap_all
                 missing = jnp.where(moving, jnp.maximum(deficit, 0.0), 0.0)
+                if spec.virtual_pressure == "ghost":
+                    # virtual neighbours carry the pressure extrapolated to zero half a spacing out
+                    deficits, kappas = flat_surface_ghost_table(spec.dim, spec.re_laplacian, spec.surface_beta)
+                    missing = missing * jnp.interp(missing, jnp.asarray(deficits, missing.dtype),
+                                                   jnp.asarray(kappas, missing.dtype))
             system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing)
             x0 = jnp.where(unknown, state.pressure[:rows], 0.0)
             p, iterations, residual = pressure_lib.solve(spec.cg_tol, spec.cg_max_iter, system, b, x0)

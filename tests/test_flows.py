@@ -55,7 +55,9 @@ def test_still_water_keeps_every_particle_in_the_tank(still_water):
 
 
 @pytest.mark.xfail(strict=True, reason="measured mean bottom pressure 1.056 rho g (H - y) at l0 = 1 cm (target within "
-                                       "3 %); see benchmarks/README.md")
+                                       "3 %): the default virtual surface puts P = 0 1.2 spacings above the top row; "
+                                       "virtual_pressure='ghost' passes (next test) but doubles the spurious speed; "
+                                       "see docs/model.md")
 def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
     ratio = still_water["ratio"]
     assert abs(ratio.mean() - 1.0) < 0.03, f"mean bottom pressure {ratio.mean():.4f} rho g (H - y)"
@@ -67,6 +69,19 @@ def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
 def test_still_water_spurious_speed_below_1_percent(still_water):
     speed = still_water["speed"]
     assert speed.max() < 0.01 * still_water["sqrt_gH"], f"max spurious speed {speed.max():.4f} m/s"
+
+
+def test_still_water_with_ghost_virtual_pressure_has_hydrostatic_bottom_pressure():
+    """``virtual_pressure="ghost"`` moves the virtual surface's P = 0 from ~1.2 spacings above the top row
+    to half a spacing above it: the +5.6 % of the default becomes hydrostatic within 3 %."""
+    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, virtual_pressure="ghost")
+    kind = np.asarray(scene.state.kind)
+    result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
+    settled = result.times >= 1.0
+    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
+                                scene.spec.l0, 0.2, float(scene.params.rho), 9.81)
+    assert abs(ratio.mean() - 1.0) < 0.03, f"mean bottom pressure {ratio.mean():.4f} rho g (H - y)"
+    assert ratio.std() < 0.02, f"bottom pressure std over time {ratio.std():.4f}"
 
 
 def test_coarse_dam_break_front_follows_koshizuka_oka():
