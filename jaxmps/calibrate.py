@@ -364,6 +364,9 @@ def _broyden(J, dr, step):
 
 
 PROBE_STEPS = (0.1, 0.2, 0.4, 0.8, 1.6)  # in the unconstrained coordinate: factors e^±0.1 ... e^±1.6
+# A Gauss-Newton step shorter than this (in z; 0.1 % of the parameter) is no progress: where the damping
+# has shrunk the step that far, a lower loss is the ensemble's particle-scale noise, not the trend.
+MIN_STEP = 1e-3
 
 
 def _probe(loss_at: Callable, z: np.ndarray, loss: float, steps: Sequence[float] = PROBE_STEPS):
@@ -547,6 +550,9 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                 A = JtJ + damping * (np.diag(np.diag(JtJ)) + 1e-12 * np.eye(len(fit)))
                 step = -np.linalg.lstsq(A, grad_z, rcond=None)[0]
                 step = step * min(1.0, 1.0 / max(np.abs(step).max(), 1e-300))  # at most a factor e per iteration
+                if np.abs(step).max() < MIN_STEP:
+                    why = f"the damped steps shrank below {MIN_STEP:g} in log-parameter without lowering the loss"
+                    break
                 cand = evaluate(z + step, with_jacobian=not secant_only)
                 if secant_only and not cand[4] < loss and np.all(np.isfinite(cand[2])):
                     # a rejected step still measures the response: fold it into the secant Jacobian
