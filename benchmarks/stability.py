@@ -132,81 +132,94 @@ def impact(l0, t_end):
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--only", default="1,2,3,4,5",
+                    help="comma-separated test numbers; a subset writes results/stability_only_N[_M...].json/.md")
     args = ap.parse_args()
     q = args.quick
+    only = {int(k) for k in args.only.split(",")}
+    if not only <= {1, 2, 3, 4, 5}:
+        ap.error(f"--only {args.only}: the tests are numbered 1-5")
     l0_fluid = 0.01 if q else 0.005
     results, rows = {}, []
 
-    print("[1] still water", flush=True)
-    sw = still(l0_fluid, 0.2 if q else 0.3, 5.0 if q else 20.0, 1.0)
-    results["still_water"] = sw
-    for name, value, target, ok in still_water.rows_of(sw):
-        rows.append([f"1 still water {sw['t_end']:g} s: {name}", value, target, ok])
+    if 1 in only:
+        print("[1] still water", flush=True)
+        sw = still(l0_fluid, 0.2 if q else 0.3, 5.0 if q else 20.0, 1.0)
+        results["still_water"] = sw
+        for name, value, target, ok in still_water.rows_of(sw):
+            rows.append([f"1 still water {sw['t_end']:g} s: {name}", value, target, ok])
 
-    print("[2] Courant sweep", flush=True)
-    courants = (0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0)
-    sweep_l0 = 0.01  # both modes: ~30 runs of 0.5 s; at 5 mm the small Courant numbers alone take minutes each
-    guarded = courant_sweep(sweep_l0, courants, ("mixed", "original"), 0.5)
-    relaxed = courant_sweep(sweep_l0, courants, ("mixed", "original"), 0.5, courant_max=5.0)
-    results["courant_sweep"] = dict(guarded=guarded, guard_relaxed=relaxed)
-    for source in ("mixed", "original"):
-        runs = [r for r in guarded if r["source"] == source]
-        good = [r["courant"] for r in runs if r["error"] is None]
-        bad = [r for r in runs if r["error"] is not None]
-        clean = all(r["frames_finite"] for r in bad) and all(r["error"].startswith("run stopped") for r in bad)
-        rows.append([f"2 Courant sweep, {source} source: largest C that runs 0.5 s (guard 0.5)",
-                     max(good) if good else "none", ">= 0.2 (default)", bool(good) and max(good) >= 0.2])
-        rows.append([f"2 Courant sweep, {source} source: failure is a clear error, frames finite",
-                     (f"C={bad[0]['courant']}: " + bad[0]["error"][:90]) if bad else f"no failure up to C={courants[-1]}",
-                     "SimulationError, no NaN", clean])
-        loose = [r for r in relaxed if r["source"] == source]
-        survived = [r["courant"] for r in loose if r["error"] is None]
-        broke = [r for r in loose if r["error"] is not None]
-        rows.append([f"2 Courant sweep, {source} source, guard relaxed to 5: largest C that runs / first that breaks",
-                     f"{max(survived) if survived else 'none'} / "
-                     + (f"C={broke[0]['courant']}: {broke[0]['error'][:70]}" if broke else "none"), "(figure)", ""])
+    if 2 in only:
+        print("[2] Courant sweep", flush=True)
+        courants = (0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0)
+        sweep_l0 = 0.01  # both modes: ~30 runs of 0.5 s; at 5 mm the small Courant numbers alone take minutes each
+        # quick: the default and its neighbours under the guard, and where the solver breaks without it
+        guarded = courant_sweep(sweep_l0, (0.1, 0.2, 0.3) if q else courants, ("mixed", "original"), 0.5)
+        relaxed = courant_sweep(sweep_l0, (0.4, 0.6, 0.8) if q else courants, ("mixed", "original"), 0.5,
+                                courant_max=5.0)
+        results["courant_sweep"] = dict(guarded=guarded, guard_relaxed=relaxed)
+        for source in ("mixed", "original"):
+            runs = [r for r in guarded if r["source"] == source]
+            good = [r["courant"] for r in runs if r["error"] is None]
+            bad = [r for r in runs if r["error"] is not None]
+            clean = all(r["frames_finite"] for r in bad) and all(r["error"].startswith("run stopped") for r in bad)
+            rows.append([f"2 Courant sweep, {source} source: largest C that runs 0.5 s (guard 0.5)",
+                         max(good) if good else "none", ">= 0.2 (default)", bool(good) and max(good) >= 0.2])
+            rows.append([f"2 Courant sweep, {source} source: failure is a clear error, frames finite",
+                         (f"C={bad[0]['courant']}: " + bad[0]["error"][:90]) if bad else f"no failure up to C={max(r['courant'] for r in runs)}",
+                         "SimulationError, no NaN", clean])
+            loose = [r for r in relaxed if r["source"] == source]
+            survived = [r["courant"] for r in loose if r["error"] is None]
+            broke = [r for r in loose if r["error"] is not None]
+            rows.append([f"2 Courant sweep, {source} source, guard relaxed to 5: largest C that runs / first that breaks",
+                         f"{max(survived) if survived else 'none'} / "
+                         + (f"C={broke[0]['courant']}: {broke[0]['error'][:70]}" if broke else "none"), "(figure)", ""])
 
-    print("[3] perturbed lattice", flush=True)
-    pl = still(0.01 if q else l0_fluid, 0.2 if q else 0.3, 2.0 if q else 5.0, 1.0, perturb=0.1)
-    results["perturbed_lattice"] = pl
-    rows.append([f"3 perturbed lattice (+-0.1 l0): runs {pl['t_end']:g} s, finite", pl["error"] or "ok", "no error",
-                 pl["error"] is None and pl["all_finite"]])
-    rows.append(["3 perturbed lattice: mean bottom pressure / rho g (H-y)", pl["bottom_pressure_mean"], "within 0.98-1.02",
-                 abs(pl["bottom_pressure_mean"] - 1) < 0.02])
-    rows.append(["3 perturbed lattice: max spurious speed / sqrt(gH)", pl["spurious_speed_max_over_sqrt_gH"], "< 0.01",
-                 pl["spurious_speed_max_over_sqrt_gH"] < 0.01])
+    if 3 in only:
+        print("[3] perturbed lattice", flush=True)
+        pl = still(0.01 if q else l0_fluid, 0.2 if q else 0.3, 2.0 if q else 5.0, 1.0, perturb=0.1)
+        results["perturbed_lattice"] = pl
+        rows.append([f"3 perturbed lattice (+-0.1 l0): runs {pl['t_end']:g} s, finite", pl["error"] or "ok", "no error",
+                     pl["error"] is None and pl["all_finite"]])
+        rows.append(["3 perturbed lattice: mean bottom pressure / rho g (H-y)", pl["bottom_pressure_mean"], "within 0.98-1.02",
+                     abs(pl["bottom_pressure_mean"] - 1) < 0.02])
+        rows.append(["3 perturbed lattice: max spurious speed / sqrt(gH)", pl["spurious_speed_max_over_sqrt_gH"], "< 0.01",
+                     pl["spurious_speed_max_over_sqrt_gH"] < 0.01])
 
-    print("[4] settled pile", flush=True)
-    hold = 2.0 if q else 10.0
-    results["pile"] = []
-    for solve in ("implicit", "pairwise"):
-        p = pile(0.01, hold, solve)
-        results["pile"].append(p)
-        rows.append([f"4 pile 20 deg, mu 0.8, {solve}: creep speed over the last {hold / 2:g} s (m/s, mean / max)",
-                     f"{p['creep_speed_mean']:.2e} / {p['creep_speed_max']:.2e}", "mean < 1e-3",
-                     p["error"] is None and p["creep_speed_mean"] < 1e-3])
-        rows.append([f"4 pile {solve}: largest displacement / l0 after {hold:g} s",
-                     p["displacement_max_over_l0"], "< 0.5", p["displacement_max_over_l0"] < 0.5])
+    if 4 in only:
+        print("[4] settled pile", flush=True)
+        hold = 2.0 if q else 10.0
+        results["pile"] = []
+        for solve in ("implicit", "pairwise"):
+            p = pile(0.01, hold, solve)
+            results["pile"].append(p)
+            rows.append([f"4 pile 20 deg, mu 0.8, {solve}: creep speed over the last {hold / 2:g} s (m/s, mean / max)",
+                         f"{p['creep_speed_mean']:.2e} / {p['creep_speed_max']:.2e}", "mean < 1e-3",
+                         p["error"] is None and p["creep_speed_mean"] < 1e-3])
+            rows.append([f"4 pile {solve}: largest displacement / l0 after {hold:g} s",
+                         p["displacement_max_over_l0"], "< 0.5", p["displacement_max_over_l0"] < 0.5])
 
-    print("[5] high impact", flush=True)
-    im = impact(l0_fluid, 1.0 if q else 3.0)
-    results["impact"] = im
-    rows.append([f"5 dam break to {im['t_end']:g} s: runs, frames finite", im["error"] or "ok", "no error",
-                 im["error"] is None and im["frames_finite"]])
-    rows.append(["5 max fluid pressure / rho g H (column)", im["max_pressure_over_rho_g_H"], "finite (figure)",
-                 math.isfinite(im["max_pressure_over_rho_g_H"])])
-    rows.append(["5 particles through a wall (final frame)", im["escaped_through_walls_final"], "0",
-                 im["escaped_through_walls_final"] == 0])
-    rows.append(["5 particles above the wall tops (final frame)", im["above_wall_tops_final"], "(figure)", ""])
-    rows.append(["5 particles that splashed out over the wall tops / left the domain (final frame)",
-                 f"{im['left_over_wall_tops_final']} / {im['left_domain_final']}", "(figure)", ""])
+    if 5 in only:
+        print("[5] high impact", flush=True)
+        im = impact(l0_fluid, 1.0 if q else 3.0)
+        results["impact"] = im
+        rows.append([f"5 dam break to {im['t_end']:g} s: runs, frames finite", im["error"] or "ok", "no error",
+                     im["error"] is None and im["frames_finite"]])
+        rows.append(["5 max fluid pressure / rho g H (column)", im["max_pressure_over_rho_g_H"], "finite (figure)",
+                     math.isfinite(im["max_pressure_over_rho_g_H"])])
+        rows.append(["5 particles through a wall (final frame)", im["escaped_through_walls_final"], "0",
+                     im["escaped_through_walls_final"] == 0])
+        rows.append(["5 particles above the wall tops (final frame)", im["above_wall_tops_final"], "(figure)", ""])
+        rows.append(["5 particles that splashed out over the wall tops / left the domain (final frame)",
+                     f"{im['left_over_wall_tops_final']} / {im['left_domain_final']}", "(figure)", ""])
 
     passed = sum(1 for r in rows if r[3] is True)
     graded = sum(1 for r in rows if isinstance(r[3], bool))
     notes = (f"{'Quick' if q else 'Full'} mode: fluid l0 = {l0_fluid} m. {passed} of {graded} graded rows pass. "
              "Creep and displacement are of the solid particles; 'above the wall tops' counts fluid that splashed over "
              "the 0.45 m walls (the tank is open), not a failure.")
-    common.write("stability", dict(quick=q, results=results, passed=passed, graded=graded),
+    name = "stability" if only == {1, 2, 3, 4, 5} else "stability_only_" + "_".join(map(str, sorted(only)))
+    common.write(name, dict(quick=q, only=sorted(only), results=results, passed=passed, graded=graded),
                  ["test", "figure", "target", "passed"], rows, notes)
 
 
