@@ -367,6 +367,9 @@ PROBE_STEPS = (0.1, 0.2, 0.4, 0.8, 1.6)  # in the unconstrained coordinate: fact
 # A Gauss-Newton step shorter than this (in z; 0.1 % of the parameter) is no progress: where the damping
 # has shrunk the step that far, a lower loss is the ensemble's particle-scale noise, not the trend.
 MIN_STEP = 1e-3
+# Probe only where some scaled residual exceeds this many tolerances: near the targets a step that fails is
+# the ensemble's noise floor (more members lower it), and no probe of a smooth trend would do better.
+PROBE_RESIDUAL = 10.0
 
 
 def _probe(loss_at: Callable, z: np.ndarray, loss: float, steps: Sequence[float] = PROBE_STEPS):
@@ -582,6 +585,11 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                 continue
             # Stuck (a plateau, or the edge of one, where the response jumps): search out of it with
             # growing steps in each direction, once, and restart the Jacobian where the loss is lower.
+            near = bool(np.max(np.abs(r)) <= PROBE_RESIDUAL * tol)
+            if near:
+                stalled = (f"{why} within {PROBE_RESIDUAL:g}x the tolerance of the targets: the residual "
+                           f"{np.max(np.abs(r)):.3g} is at the ensemble's noise (more members lower it)")
+                break
             found = None if probed else _probe(lambda zv: evaluate(zv, with_jacobian=False), z, loss)
             if found is None:
                 stalled = (f"{why}, also after a probe out of the last plateau: start elsewhere" if probed else
