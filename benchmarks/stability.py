@@ -217,7 +217,8 @@ def main():
     graded = sum(1 for r in rows if isinstance(r[3], bool))
     notes = (f"{'Quick' if q else 'Full'} mode: fluid l0 = {l0_fluid} m. {passed} of {graded} graded rows pass. "
              "Creep and displacement are of the solid particles; 'above the wall tops' counts fluid that splashed over "
-             "the 0.45 m walls (the tank is open), not a failure.")
+             "the 0.45 m walls (the tank is open), not a failure, including the particles parked at rest outside the "
+             "domain where they left it (which they mostly do in the air, through its side faces).")
     name = "stability" if only == {1, 2, 3, 4, 5} else "stability_only_" + "_".join(map(str, sorted(only)))
     common.write(name, dict(quick=q, only=sorted(only), results=results, passed=passed, graded=graded),
                  ["test", "figure", "target", "passed"], rows, notes)
