@@ -541,15 +541,13 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
             if it == max_iter - 1:
                 break
             JtJ = J.T @ J
-            if not np.any(np.abs(grad_z) > 0):
-                # The observables stopped responding (a plateau, e.g. an angle of 0 where the column
-                # no longer collapses): no Gauss-Newton step can be taken from here.
-                why = f"the observables {observables} do not respond to {fit} near {dict(zip(fit, theta.tolist()))}"
-                accepted = False
-            else:
-                why = "no step reduced the loss"
-                accepted = None
-            for _ in range(6 if accepted is None else 0):
+            # Where the observables stopped responding (a plateau, e.g. an angle of 0 where the column
+            # no longer collapses) no Gauss-Newton step can be taken.
+            responds = bool(np.any(np.abs(grad_z) > 0))
+            why = ("no step reduced the loss" if responds else
+                   f"the observables {observables} do not respond to {fit} near {dict(zip(fit, theta.tolist()))}")
+            accepted = False
+            for _ in range(6 if responds else 0):
                 A = JtJ + damping * (np.diag(np.diag(JtJ)) + 1e-12 * np.eye(len(fit)))
                 step = -np.linalg.lstsq(A, grad_z, rcond=None)[0]
                 step = step * min(1.0, 1.0 / max(np.abs(step).max(), 1e-300))  # at most a factor e per iteration
