@@ -25,6 +25,16 @@ def weight(distance, radius):
     return jnp.where(inside, radius / safe - 1.0, 0.0)
 
 
+def _lattice_neighbours(dim: int, radius_ratio: float):
+    """Offsets ``[m, dim]``, distances ``[m]`` and weights ``[m]`` of an interior particle's
+    neighbours within ``radius_ratio`` on a unit square (2D) or cubic (3D) lattice."""
+    reach = int(np.ceil(radius_ratio))
+    offsets = np.array(list(itertools.product(range(-reach, reach + 1), repeat=dim)), float)
+    r = np.linalg.norm(offsets, axis=1)
+    inside = (r > 0) & (r < radius_ratio)
+    return offsets[inside], r[inside], radius_ratio / r[inside] - 1.0
+
+
 @functools.lru_cache(maxsize=None)
 def lattice_constants(dim: int, radius_ratio: float) -> tuple[float, float, int]:
     """Number density, λ and neighbour count of an interior particle of a unit lattice.
@@ -38,14 +48,10 @@ def lattice_constants(dim: int, radius_ratio: float) -> tuple[float, float, int]
         cubic (3D) lattice of spacing 1: ``n0 = Σ w(|r_j|)``,
         ``λ = Σ w |r_j|² / Σ w`` (Koshizuka & Oka 1996, eq. 6).
     """
-    reach = int(np.ceil(radius_ratio))
-    offsets = np.array(list(itertools.product(range(-reach, reach + 1), repeat=dim)), float)
-    r = np.linalg.norm(offsets, axis=1)
-    inside = (r > 0) & (r < radius_ratio)
-    w = radius_ratio / r[inside] - 1.0
+    _, r, w = _lattice_neighbours(dim, radius_ratio)
     n0 = float(w.sum())
-    lam = float((w * r[inside] ** 2).sum() / w.sum())
-    return n0, lam, int(inside.sum())
+    lam = float((w * r**2).sum() / w.sum())
+    return n0, lam, int(len(w))
 
 
 @functools.lru_cache(maxsize=None)
@@ -68,16 +74,11 @@ def flat_surface_ghost_table(dim: int, radius_ratio: float, beta: float) -> tupl
     Returns:
         ``(deficits, kappas)``, increasing in the deficit, for the depths whose deficit is positive.
     """
-    reach = int(np.ceil(radius_ratio))
-    offsets = np.array(list(itertools.product(range(-reach, reach + 1), repeat=dim)), float)
-    r = np.linalg.norm(offsets, axis=1)
-    inside = (r > 0) & (r < radius_ratio)
-    offsets, r = offsets[inside], r[inside]
-    w = radius_ratio / r - 1.0
+    offsets, _, w = _lattice_neighbours(dim, radius_ratio)
     n0 = w.sum()
     rise = offsets[:, -1]
     points = []
-    for k in range(reach):
+    for k in range(int(np.ceil(radius_ratio))):
         missing = rise > k
         deficit = w[missing].sum() - (1.0 - beta) * n0
         if deficit > 0:
