@@ -170,6 +170,9 @@ class SolverSpec:
             fail("free_surface", self.free_surface, f"choose one of {FREE_SURFACES}")
         if self.virtual_pressure not in VIRTUAL_PRESSURES:
             fail("virtual_pressure", self.virtual_pressure, f"choose one of {VIRTUAL_PRESSURES}")
+        if self.virtual_pressure != "zero" and self.free_surface != "virtual":
+            fail("virtual_pressure", self.virtual_pressure, "virtual particles exist only with "
+                 "free_surface='virtual'; keep virtual_pressure='zero' with free_surface='dirichlet'")
         if self.friction not in FRICTION_MODELS:
             fail("friction", self.friction, f"choose one of {FRICTION_MODELS}")
         if not 0.0 <= self.source_gamma <= 1.0:

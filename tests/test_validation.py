@@ -73,6 +73,11 @@ def test_spec_rejects_bad_choices():
         SolverSpec(dim=2, l0=0.01, domain_lo=(0, 0), domain_hi=(1, 1), pressure_source="mixd")
     with pytest.raises(ValueError, match="dim"):
         SolverSpec(dim=4, l0=0.01, domain_lo=(0,) * 4, domain_hi=(1,) * 4)
+    with pytest.raises(ValueError, match="virtual_pressure.*free_surface='virtual'"):
+        SolverSpec(dim=2, l0=0.01, domain_lo=(0, 0), domain_hi=(1, 1), free_surface="dirichlet",
+                   virtual_pressure="ghost")
+    with pytest.raises(ValueError, match="virtual_pressure"):
+        SolverSpec(dim=2, l0=0.01, domain_lo=(0, 0), domain_hi=(1, 1), virtual_pressure="extrapolated")
 
 
 @settings(max_examples=25, deadline=None)
