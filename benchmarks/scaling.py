@@ -1,6 +1,6 @@
 """Cost per step against particle count (dam break, 2D), with a log-log fit.
 
-    python benchmarks/scaling.py [--quick]
+    python benchmarks/scaling.py [--quick] [--preconditioner multigrid]
 
 Each size is the paper's geometry scaled up (column L × 2L in a 4L tank at
 l0 = 0.005 m): ~2k to ~50k particles. Timed after compilation over a fixed
@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
-def time_size(scale: float, steps: int = 40):
+def time_size(scale: float, steps: int = 40, preconditioner: str = "jacobi"):
     import jax
 
     import jaxmps
@@ -28,7 +28,7 @@ def time_size(scale: float, steps: int = 40):
     from jaxmps.rollout import init_carry, make_chunk_runner
 
     scene = jaxmps.build_scene("dam-break", l0=0.005, width=0.15 * scale, height=0.30 * scale,
-                               tank_width=0.60 * scale, tank_height=0.45 * scale)
+                               tank_width=0.60 * scale, tank_height=0.45 * scale, cg_preconditioner=preconditioner)
     search = make_neighbor_search(scene.spec)
     nbrs = search.allocate(scene.state.position, extra_capacity=8)
     run = make_chunk_runner(scene.spec, search, steps_per_frame=steps // 2, frames_per_chunk=2)
@@ -50,11 +50,13 @@ def time_size(scale: float, steps: int = 40):
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="three sizes only")
+    ap.add_argument("--preconditioner", default="jacobi", choices=["jacobi", "multigrid"],
+                    help="CG preconditioner (results/scaling_multigrid.* for multigrid)")
     args = ap.parse_args()
     scales = [1.0, 2.0, 3.0] if args.quick else [0.8, 1.0, 1.5, 2.0, 3.0, 4.0, 4.8]
     rows, results = [], []
     for s in scales:
-        r = time_size(s)
+        r = time_size(s, preconditioner=args.preconditioner)
         results.append(r)
         rows.append([r["particles"], r["fluid"], r["ms_per_step"], r["ms_per_step"] * 1e3 / r["particles"],
                      r["cg_iterations"], r["compile_s"]])
@@ -64,10 +66,11 @@ def main():
     slope, _ = np.polyfit(np.log(n), np.log(t), 1)
     per_it = t / np.array([r["cg_iterations"] for r in results])
     slope_it, _ = np.polyfit(np.log(n), np.log(per_it), 1)
-    notes = (f"log-log slope of ms/step against particles: {slope:.3f} (target <= 1.15); of ms per CG iteration "
+    notes = (f"CG preconditioner: {args.preconditioner}. log-log slope of ms/step against particles: {slope:.3f} (target <= 1.15); of ms per CG iteration "
              f"(cost at fixed iteration count): {slope_it:.3f}. CG iterations grow with resolution (the pressure "
              f"equation's condition number grows like N for a Jacobi preconditioner), which is most of any excess.")
-    common.write("scaling", dict(sizes=results, slope=slope, slope_per_cg_iteration=slope_it),
+    name = "scaling" if args.preconditioner == "jacobi" else f"scaling_{args.preconditioner}"
+    common.write(name, dict(sizes=results, slope=slope, slope_per_cg_iteration=slope_it),
                  ["particles", "fluid", "ms/step", "us/particle-step", "CG it/step", "compile (s)"], rows, notes)
 
 

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import multigrid as multigrid_lib
 from .neighbors import PairGeometry
 from .spec import SolverSpec
 
@@ -76,15 +77,18 @@ class PressureSystem:
         idx: ``[n, k]`` neighbour indices.
         off: ``[n, k]`` off-diagonal couplings (zero unless both ends are unknowns).
         diagonal: ``[n]`` diagonal (1 on rows whose pressure is fixed at 0).
+        multigrid: the aggregation hierarchy of this operator
+            (:class:`jaxmps.multigrid.Multigrid`) when CG is multigrid-preconditioned, else None.
     """
 
     idx: jax.Array
     off: jax.Array
     diagonal: jax.Array
+    multigrid: multigrid_lib.Multigrid | None = None
 
 
 def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown, rho, dt,
-                 missing_weight=None) -> PressureSystem:
+                 missing_weight=None, position=None) -> PressureSystem:
     """Assembles the operator's coefficients (not a matrix).
 
     Args:
@@ -96,6 +100,8 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
         missing_weight: optional ``[n]`` Laplacian weight missing from a particle's
             neighbourhood (``β n0 - Σ_j w_ij``, ≥ 0), counted as virtual neighbours at zero
             pressure (``free_surface="virtual"``): it adds to the diagonal only.
+        position: ``[rows, dim]`` positions the weights were computed at; needed (and only
+            used) by ``spec.cg_preconditioner="multigrid"`` to aggregate the rows by cell.
     """
     coef = 2.0 * spec.dim / (spec.lambda_laplacian * spec.n0_laplacian)
     rows = geometry.idx.shape[0]
@@ -109,7 +115,31 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
     if missing_weight is not None:
         diag = diag + coef * missing_weight
     diag = jnp.where(unknown, diag, 1.0)
-    return PressureSystem(idx=idx, off=off, diagonal=diag)
+    multigrid = None
+    if spec.cg_preconditioner == "multigrid":
+        multigrid = multigrid_lib.build(pressure_hierarchy(spec), idx, off, diag, unknown, position)
+    return PressureSystem(idx=idx, off=off, diagonal=diag, multigrid=multigrid)
+
+
+AGGREGATE = 4.0
+"""First-level cell of the multigrid preconditioner over ``l0``: above the Laplacian radius (3.1),
+so every coarse operator is a ``3^d`` stencil (at 2 l0 the first one reaches two cells and costs
+as much per application as the particle operator)."""
+
+
+@functools.lru_cache(maxsize=None)
+def pressure_hierarchy(spec: SolverSpec) -> multigrid_lib.GridHierarchy:
+    """The static aggregation grids of ``spec``'s domain box (cells of ``AGGREGATE l0``)."""
+    return multigrid_lib.grid_hierarchy(spec.domain_lo, spec.domain_hi, spec.l0, spec.re_laplacian * spec.l0,
+                                        AGGREGATE)
+
+
+def preconditioner(spec: SolverSpec, system: PressureSystem):
+    """``r ↦ M⁻¹ r`` for CG: Jacobi, or one aggregation-multigrid V-cycle."""
+    inv_diag = 1.0 / system.diagonal
+    if system.multigrid is None:
+        return lambda r: inv_diag * r
+    return multigrid_lib.make_preconditioner(pressure_hierarchy(spec), inv_diag, system.multigrid)
 
 
 def apply(system: PressureSystem, v: jax.Array) -> jax.Array:
@@ -118,15 +148,15 @@ def apply(system: PressureSystem, v: jax.Array) -> jax.Array:
     return system.diagonal * v - jnp.sum(system.off * v.at[system.idx].get(mode="promise_in_bounds"), axis=1)
 
 
-def _pcg(matvec, b, x0, inv_diag, atol, max_iter, stall_window=40):
-    """Jacobi-preconditioned CG. Returns ``(x, iterations, residual_norm)``.
+def _pcg(matvec, b, x0, precondition, atol, max_iter, stall_window=40):
+    """Preconditioned CG (``precondition``: ``r ↦ M⁻¹ r``, symmetric positive definite). Returns ``(x, iterations, residual_norm)``.
 
     Stops at ``|r| <= atol``, after ``max_iter`` iterations, or when the residual
     has not improved for ``stall_window`` iterations (float32 stalls near a
     relative residual of 1e-6; iterating on only wastes time).
     """
     r0 = b - matvec(x0)
-    z0 = inv_diag * r0
+    z0 = precondition(r0)
     rz0 = jnp.vdot(r0, z0)
     norm0 = jnp.linalg.norm(r0)
 
@@ -141,7 +171,7 @@ def _pcg(matvec, b, x0, inv_diag, atol, max_iter, stall_window=40):
         alpha = jnp.where(pap > 0, rz / jnp.where(pap > 0, pap, 1.0), 0.0)
         x = x + alpha * p
         r = r - alpha * ap
-        z = inv_diag * r
+        z = precondition(r)
         rz_new = jnp.vdot(r, z)
         beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
         p = z + beta * p
@@ -156,11 +186,12 @@ def _pcg(matvec, b, x0, inv_diag, atol, max_iter, stall_window=40):
     return x, k, rnorm
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def solve(tol: float, max_iter: int, system: PressureSystem, b: jax.Array, x0: jax.Array):
-    """Solves ``A x = b`` by warm-started Jacobi-PCG.
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def solve(spec: SolverSpec, tol: float, max_iter: int, system: PressureSystem, b: jax.Array, x0: jax.Array):
+    """Solves ``A x = b`` by warm-started preconditioned CG.
 
     Args:
+        spec: static spec (which preconditioner; the multigrid grids).
         tol: relative residual tolerance (``|b - A x| <= tol |b|``).
         max_iter: iteration cap.
         system: the operator.
@@ -172,25 +203,25 @@ def solve(tol: float, max_iter: int, system: PressureSystem, b: jax.Array, x0: j
         ``(x, iterations, relative_residual)``.
     """
     atol = tol * jnp.linalg.norm(b)
-    x, k, rnorm = _pcg(functools.partial(apply, system), b, x0, 1.0 / system.diagonal, atol, max_iter)
+    x, k, rnorm = _pcg(functools.partial(apply, system), b, x0, preconditioner(spec, system), atol, max_iter)
     bnorm = jnp.linalg.norm(b)
     rel = jnp.where(bnorm > 0, rnorm / jnp.where(bnorm > 0, bnorm, 1.0), 0.0)
     return x, k, rel
 
 
 @solve.defjvp
-def _solve_jvp(tol, max_iter, primals, tangents):
+def _solve_jvp(spec, tol, max_iter, primals, tangents):
     system, b, x0 = primals
     system_dot, b_dot, _ = tangents
-    x, k, rel = solve(tol, max_iter, system, b, x0)
+    x, k, rel = solve(spec, tol, max_iter, system, b, x0)
     # A ẋ = ḃ - Ȧ x, with Ȧ built from the tangents of the coefficients.
     a_dot_x = system_dot.diagonal * x - jnp.sum(system_dot.off * x[system.idx], axis=1)
     rhs = b_dot - a_dot_x
-    inv_diag = 1.0 / system.diagonal
+    precondition = preconditioner(spec, system)
 
     def tangent_solve(matvec, r):
         atol = tol * jnp.linalg.norm(r)
-        return _pcg(matvec, r, jnp.zeros_like(r), inv_diag, atol, max_iter)[0]
+        return _pcg(matvec, r, jnp.zeros_like(r), precondition, atol, max_iter)[0]
 
     x_dot = jax.lax.custom_linear_solve(functools.partial(apply, system), rhs, tangent_solve, symmetric=True)
     k_dot = np.zeros(np.shape(k), jax.dtypes.float0)

@@ -18,6 +18,7 @@ FRICTION_MODELS = ("none", "stacking", "pressure")
 FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise")
 FREE_SURFACES = ("virtual", "dirichlet")
 VIRTUAL_PRESSURES = ("zero", "ghost")
+CG_PRECONDITIONERS = ("jacobi", "multigrid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +71,9 @@ class SolverSpec:
             pressure equation; keeps the operator positive definite.
         cg_tol: relative residual at which conjugate gradients stops.
         cg_max_iter: iteration cap of conjugate gradients.
+        cg_preconditioner: ``"jacobi"`` (the diagonal) or ``"multigrid"``: one V-cycle of
+            aggregation multigrid on a regular grid of ``4 l0`` cells over the domain box
+            (:mod:`jaxmps.multigrid`), built anew each step.
         collision_ratio: pairs closer than this times l0 and approaching collide.
         restitution: coefficient of restitution of the collision model.
         viscosity: trace the viscous term (fluid scenes with ν > 0).
@@ -124,6 +128,7 @@ class SolverSpec:
     compressibility: float = 0.45e-9
     cg_tol: float = 1e-5
     cg_max_iter: int = 400
+    cg_preconditioner: str = "jacobi"
     collision_ratio: float = 0.7
     restitution: float = 0.2
     viscosity: bool = True
@@ -183,6 +188,8 @@ class SolverSpec:
             fail("compressibility", self.compressibility, "must be >= 0 (1/Pa)")
         if not 0.0 < self.cg_tol < 1.0:
             fail("cg_tol", self.cg_tol, "the relative CG tolerance must lie in (0, 1)")
+        if self.cg_preconditioner not in CG_PRECONDITIONERS:
+            fail("cg_preconditioner", self.cg_preconditioner, f"choose one of {CG_PRECONDITIONERS}")
         if self.cg_max_iter < 1:
             fail("cg_max_iter", self.cg_max_iter, "need at least one iteration")
         if not 0.0 <= self.collision_ratio < 1.0:

@@ -255,9 +255,9 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                     deficits, kappas = flat_surface_ghost_table(spec.dim, spec.re_laplacian, spec.surface_beta)
                     missing = missing * jnp.interp(missing, jnp.asarray(deficits, missing.dtype),
                                                    jnp.asarray(kappas, missing.dtype))
-            system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing)
+            system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing, r_star)
             x0 = jnp.where(unknown, state.pressure[:rows], 0.0)
-            p, iterations, residual = pressure_lib.solve(spec.cg_tol, spec.cg_max_iter, system, b, x0)
+            p, iterations, residual = pressure_lib.solve(spec, spec.cg_tol, spec.cg_max_iter, system, b, x0)
             if spec.clamp_negative_pressure:
                 p = jnp.maximum(p, 0.0)
             p = jnp.where(unknown, p, 0.0)

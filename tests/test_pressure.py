@@ -40,10 +40,10 @@ def test_matrix_free_operator_is_symmetric_positive_definite(x64):
 @pytest.mark.parametrize("dtype,tol", [(jnp.float32, 1e-5), (jnp.float64, 1e-10)])
 def test_cg_solves_to_tolerance(dtype, tol):
     with jax.enable_x64(dtype == jnp.float64):
-        _, _, _, unknown, system = _system(dtype)
+        spec, _, _, unknown, system = _system(dtype)
         rng = np.random.default_rng(3)
         b = jnp.where(unknown, jnp.asarray(rng.normal(size=unknown.shape), dtype), 0.0)
-        x, iters, rel = P.solve(tol, 500, system, b, jnp.zeros_like(b))
+        x, iters, rel = P.solve(spec, tol, 500, system, b, jnp.zeros_like(b))
         assert x.dtype == dtype
         x_ref = np.linalg.solve(_dense(system).astype(np.float64), np.asarray(b, np.float64))
         assert float(rel) <= tol * 1.0001 or dtype == jnp.float32  # float32 may stall just above
@@ -52,10 +52,10 @@ def test_cg_solves_to_tolerance(dtype, tol):
 
 
 def test_warm_start_needs_fewer_iterations():
-    _, _, _, unknown, system = _system()
+    spec, _, _, unknown, system = _system()
     b = jnp.where(unknown, 1.0, 0.0)
-    x, it_cold, _ = P.solve(1e-5, 500, system, b, jnp.zeros_like(b))
-    _, it_warm, _ = P.solve(1e-5, 500, system, b * 1.01, x)
+    x, it_cold, _ = P.solve(spec, 1e-5, 500, system, b, jnp.zeros_like(b))
+    _, it_warm, _ = P.solve(spec, 1e-5, 500, system, b * 1.01, x)
     assert int(it_warm) < int(it_cold)
 
 
@@ -65,7 +65,7 @@ def test_solve_derivatives_are_implicit_and_correct(x64):
 
     def f(scale_w, scale_b):
         s = P.PressureSystem(idx=system.idx, off=system.off * scale_w, diagonal=system.diagonal * scale_w)
-        x, _, _ = P.solve(1e-12, 500, s, b * scale_b, jnp.zeros_like(b))
+        x, _, _ = P.solve(spec, 1e-12, 500, s, b * scale_b, jnp.zeros_like(b))
         return jnp.sum(x**2)
 
     check_grads(f, (1.3, 0.7), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5)
