@@ -148,21 +148,31 @@ def apply(system: PressureSystem, v: jax.Array) -> jax.Array:
     return system.diagonal * v - jnp.sum(system.off * v.at[system.idx].get(mode="promise_in_bounds"), axis=1)
 
 
+STALL_FLOOR_EPS = 1000.0
+"""CG counts a stall only once its residual is below this many machine epsilons of ``|b|``."""
+
+
 def _pcg(matvec, b, x0, precondition, atol, max_iter, stall_window=40):
     """Preconditioned CG (``precondition``: ``r ↦ M⁻¹ r``, symmetric positive definite). Returns ``(x, iterations, residual_norm)``.
 
     Stops at ``|r| <= atol``, after ``max_iter`` iterations, or when the residual
-    has not improved for ``stall_window`` iterations (float32 stalls near a
-    relative residual of 1e-6; iterating on only wastes time).
+    has stalled: not improved for ``stall_window`` iterations once it is within
+    round-off reach (below ``STALL_FLOOR_EPS`` machine epsilons of ``|b|``; float32
+    stalls near a relative residual of 1e-6, and iterating on only wastes time).
+    Above that floor a long climb of the residual is CG's normal non-monotone
+    behaviour on a poorly conditioned system (a cold start on 80 x 80 particles
+    rises for over 40 iterations before it falls), not a stall.
     """
     r0 = b - matvec(x0)
     z0 = precondition(r0)
     rz0 = jnp.vdot(r0, z0)
     norm0 = jnp.linalg.norm(r0)
+    stall_floor = STALL_FLOOR_EPS * float(jnp.finfo(b.dtype).eps) * jnp.linalg.norm(b)
 
     def cond(carry):
         x, r, p, rz, k, rnorm, best, k_best = carry
-        return (k < max_iter) & (rnorm > atol) & (k - k_best < stall_window)
+        stalled = (k - k_best >= stall_window) & (best <= stall_floor)
+        return (k < max_iter) & (rnorm > atol) & ~stalled
 
     def body(carry):
         x, r, p, rz, k, rnorm, best, k_best = carry

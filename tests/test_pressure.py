@@ -59,6 +59,19 @@ def test_warm_start_needs_fewer_iterations():
     assert int(it_warm) < int(it_cold)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_cg_does_not_take_a_rising_residual_for_a_stall(dtype):
+    """A cold start on 80 x 80 particles: CG's residual climbs for over 40 iterations before it
+    falls. The stall test once stopped it there, at a relative residual of 1.96."""
+    with jax.enable_x64(dtype == jnp.float64):
+        spec, _, _, unknown, system = _system(dtype, n_side=80)
+        b = jnp.where(unknown, 1.0, 0.0).astype(dtype)
+        x, iterations, rel = P.solve(spec, 1e-5, 2000, system, b, jnp.zeros_like(b))
+        assert float(rel) <= 1e-5, (int(iterations), float(rel))
+        residual = np.asarray(b, np.float64) - np.asarray(P.apply(system, x), np.float64)
+        assert np.linalg.norm(residual) <= 2e-5 * np.linalg.norm(np.asarray(b, np.float64))
+
+
 def test_solve_derivatives_are_implicit_and_correct(x64):
     spec, geom, w, unknown, system = _system(jnp.float64, n_side=6)
     b = jnp.where(unknown, 1.0, 0.0)
