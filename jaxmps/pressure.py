@@ -101,7 +101,7 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
             neighbourhood (``β n0 - Σ_j w_ij``, ≥ 0), counted as virtual neighbours at zero
             pressure (``free_surface="virtual"``): it adds to the diagonal only.
         position: ``[rows, dim]`` positions the weights were computed at; needed (and only
-            used) by ``spec.cg_preconditioner="multigrid"`` to aggregate the rows by cell.
+            used) by the multigrid preconditioner to aggregate the rows by cell.
     """
     coef = 2.0 * spec.dim / (spec.lambda_laplacian * spec.n0_laplacian)
     rows = geometry.idx.shape[0]
@@ -116,9 +116,26 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
         diag = diag + coef * missing_weight
     diag = jnp.where(unknown, diag, 1.0)
     multigrid = None
-    if spec.cg_preconditioner == "multigrid":
+    if uses_multigrid(spec, rows):
+        if position is None:
+            raise ValueError(f"build_system: the multigrid preconditioner (cg_preconditioner="
+                             f"{spec.cg_preconditioner!r}, {rows} rows) aggregates rows by position; pass "
+                             "position=[rows, dim] (the positions the weights were computed at), or use "
+                             "cg_preconditioner='jacobi'")
         multigrid = multigrid_lib.build(pressure_hierarchy(spec), idx, off, diag, unknown, position)
     return PressureSystem(idx=idx, off=off, diagonal=diag, multigrid=multigrid)
+
+
+MULTIGRID_MIN_ROWS = 2000
+"""``cg_preconditioner="auto"`` uses multigrid from this many pressure rows (dam break, 2 CPU
+cores: multigrid 2 % slower per step at 1,640 rows, 10 % faster at 2,408, 2.7x at 47k)."""
+
+
+def uses_multigrid(spec: SolverSpec, rows: int) -> bool:
+    """Whether the pressure solve of ``rows`` rows is multigrid-preconditioned (decided while tracing)."""
+    if spec.cg_preconditioner == "auto":
+        return rows >= MULTIGRID_MIN_ROWS
+    return spec.cg_preconditioner == "multigrid"
 
 
 AGGREGATE = 4.0

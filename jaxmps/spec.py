@@ -18,7 +18,7 @@ FRICTION_MODELS = ("none", "stacking", "pressure")
 FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise")
 FREE_SURFACES = ("virtual", "dirichlet")
 VIRTUAL_PRESSURES = ("zero", "ghost")
-CG_PRECONDITIONERS = ("jacobi", "multigrid")
+CG_PRECONDITIONERS = ("auto", "jacobi", "multigrid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,9 +71,14 @@ class SolverSpec:
             pressure equation; keeps the operator positive definite.
         cg_tol: relative residual at which conjugate gradients stops.
         cg_max_iter: iteration cap of conjugate gradients.
-        cg_preconditioner: ``"jacobi"`` (the diagonal) or ``"multigrid"``: one V-cycle of
-            aggregation multigrid on a regular grid of ``4 l0`` cells over the domain box
-            (:mod:`jaxmps.multigrid`), built anew each step.
+        cg_preconditioner: ``"multigrid"``: Jacobi plus a coarse correction by aggregation
+            multigrid on a regular grid of ``4 l0`` cells over the domain box
+            (:mod:`jaxmps.multigrid`), built anew each step; CG iterations stay nearly flat
+            with resolution (dam break: 22 per step at 3k particles, 26 at 47k). ``"jacobi"``:
+            the diagonal alone (74 and 198). ``"auto"`` (default): multigrid for scenes of at
+            least ``pressure.MULTIGRID_MIN_ROWS`` (2,000) pressure rows, Jacobi below, where
+            the coarse levels cost more than the iterations they save (measured crossover
+            between 1,640 and 2,408 rows; 41 % slower at 758).
         collision_ratio: pairs closer than this times l0 and approaching collide.
         restitution: coefficient of restitution of the collision model.
         viscosity: trace the viscous term (fluid scenes with ν > 0).
@@ -128,7 +133,7 @@ class SolverSpec:
     compressibility: float = 0.45e-9
     cg_tol: float = 1e-5
     cg_max_iter: int = 400
-    cg_preconditioner: str = "jacobi"
+    cg_preconditioner: str = "auto"
     collision_ratio: float = 0.7
     restitution: float = 0.2
     viscosity: bool = True

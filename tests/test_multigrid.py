@@ -144,3 +144,46 @@ def test_dam_break_with_multigrid_follows_the_jacobi_run(x64):
 def test_an_unknown_preconditioner_is_refused_with_the_choices():
     with pytest.raises(ValueError, match="cg_preconditioner.*jacobi.*multigrid"):
         SolverSpec(dim=2, l0=0.01, domain_lo=(0.0, 0.0), domain_hi=(1.0, 1.0), cg_preconditioner="ilu")
+
+
+def test_multigrid_in_three_dimensions_is_spd_and_converges(x64):
+    l0 = 0.01
+    n_side = 12
+    rng = np.random.default_rng(1)
+    g = np.stack(np.meshgrid(*[np.arange(n_side) * l0] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pos = jnp.asarray(g + rng.normal(scale=0.1 * l0, size=g.shape) + 2 * l0)
+    unknown = jnp.asarray(g[:, 2] < (n_side - 2) * l0)
+    iterations = {}
+    for pre in ("jacobi", "multigrid"):
+        spec = SolverSpec(dim=3, l0=l0, domain_lo=(0.0,) * 3, domain_hi=((n_side + 4) * l0,) * 3,
+                          cg_preconditioner=pre)
+        geom = pair_geometry(pos, make_neighbor_search(spec).allocate(pos).idx, far=1.0)
+        w = pair_weights(geom, spec.re_laplacian * l0)
+        system = P.build_system(spec, geom, w, unknown, jnp.asarray(1000.0), jnp.asarray(1e-3), position=pos)
+        b = jnp.where(unknown, 1.0, 0.0)
+        x, iterations[pre], rel = P.solve(spec, 1e-10, 1000, system, b, jnp.zeros_like(b))
+        assert float(rel) <= 1e-10
+    probe = jnp.where(unknown, jnp.asarray(rng.normal(size=unknown.shape)), 0.0)
+    other = jnp.where(unknown, jnp.asarray(rng.normal(size=unknown.shape)), 0.0)
+    m = P.preconditioner(spec, system)
+    # symmetric (u·Mv = v·Mu) and positive on random probes
+    np.testing.assert_allclose(float(jnp.vdot(other, m(probe))), float(jnp.vdot(probe, m(other))), rtol=1e-10)
+    assert float(jnp.vdot(probe, m(probe))) > 0
+    assert int(iterations["multigrid"]) < int(iterations["jacobi"]), iterations
+
+
+def test_auto_preconditioner_uses_multigrid_only_for_large_systems():
+    small = _system("auto", jnp.float32, n_side=20)[1]  # 400 rows
+    large = _system("auto", jnp.float32, n_side=50)[1]  # 2,500 rows
+    assert small.multigrid is None and large.multigrid is not None
+    assert P.MULTIGRID_MIN_ROWS == 2000
+
+
+def test_multigrid_without_positions_says_what_to_pass():
+    spec, geom_system, unknown, pos = _system("jacobi", jnp.float32, n_side=10)
+    spec = spec.replace(cg_preconditioner="multigrid")
+    nbrs = make_neighbor_search(spec).allocate(pos)
+    geom = pair_geometry(pos, nbrs.idx, far=1.0)
+    w = pair_weights(geom, spec.re_laplacian * spec.l0)
+    with pytest.raises(ValueError, match="position=.*cg_preconditioner='jacobi'"):
+        P.build_system(spec, geom, w, unknown, jnp.asarray(1000.0), jnp.asarray(1e-3))

@@ -21,7 +21,8 @@ def _system(dtype=jnp.float32, n_side=10, seed=0):
     geom = pair_geometry(pos, nbrs.idx, far=1.0)
     w = pair_weights(geom, spec.re_laplacian * l0)
     unknown = jnp.asarray(rng.uniform(size=len(pos)) > 0.2)
-    system = P.build_system(spec, geom, w, unknown, jnp.asarray(1000.0, dtype), jnp.asarray(1e-3, dtype))
+    system = P.build_system(spec, geom, w, unknown, jnp.asarray(1000.0, dtype), jnp.asarray(1e-3, dtype),
+                            position=pos)
     return spec, geom, w, unknown, system
 
 
@@ -77,7 +78,8 @@ def test_solve_derivatives_are_implicit_and_correct(x64):
     b = jnp.where(unknown, 1.0, 0.0)
 
     def f(scale_w, scale_b):
-        s = P.PressureSystem(idx=system.idx, off=system.off * scale_w, diagonal=system.diagonal * scale_w)
+        s = P.PressureSystem(idx=system.idx, off=system.off * scale_w, diagonal=system.diagonal * scale_w,
+                             multigrid=system.multigrid)
         x, _, _ = P.solve(spec, 1e-12, 500, s, b * scale_b, jnp.zeros_like(b))
         return jnp.sum(x**2)
 
