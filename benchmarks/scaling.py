@@ -1,6 +1,6 @@
 """Cost per step against particle count (dam break, 2D), with a log-log fit.
 
-    python benchmarks/scaling.py [--quick] [--preconditioner multigrid]
+    python benchmarks/scaling.py [--quick] [--preconditioner jacobi|multigrid]
 
 Each size is the paper's geometry scaled up (column L × 2L in a 4L tank at
 l0 = 0.005 m): ~2k to ~50k particles. Timed after compilation over a fixed
@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
-def time_size(scale: float, steps: int = 40, preconditioner: str = "jacobi"):
+def time_size(scale: float, steps: int = 40, preconditioner: str = "auto"):
     import jax
 
     import jaxmps
@@ -50,8 +50,8 @@ def time_size(scale: float, steps: int = 40, preconditioner: str = "jacobi"):
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="three sizes only")
-    ap.add_argument("--preconditioner", default="jacobi", choices=["jacobi", "multigrid"],
-                    help="CG preconditioner (results/scaling_multigrid.* for multigrid)")
+    ap.add_argument("--preconditioner", default="auto", choices=["auto", "jacobi", "multigrid"],
+                    help="CG preconditioner (default: the solver's; others write results/scaling_NAME.*)")
     args = ap.parse_args()
     scales = [1.0, 2.0, 3.0] if args.quick else [0.8, 1.0, 1.5, 2.0, 3.0, 4.0, 4.8]
     rows, results = [], []
@@ -67,9 +67,10 @@ def main():
     per_it = t / np.array([r["cg_iterations"] for r in results])
     slope_it, _ = np.polyfit(np.log(n), np.log(per_it), 1)
     notes = (f"CG preconditioner: {args.preconditioner}. log-log slope of ms/step against particles: {slope:.3f} (target <= 1.15); of ms per CG iteration "
-             f"(cost at fixed iteration count): {slope_it:.3f}. CG iterations grow with resolution (the pressure "
-             f"equation's condition number grows like N for a Jacobi preconditioner), which is most of any excess.")
-    name = "scaling" if args.preconditioner == "jacobi" else f"scaling_{args.preconditioner}"
+             f"(cost at fixed iteration count): {slope_it:.3f}. With Jacobi alone the CG iterations grow with "
+             f"resolution (the condition number grows like N), which is most of any excess; 'auto' uses multigrid "
+             f"from 2,000 pressure rows.")
+    name = "scaling" if args.preconditioner == "auto" else f"scaling_{args.preconditioner}"
     common.write(name, dict(sizes=results, slope=slope, slope_per_cg_iteration=slope_it),
                  ["particles", "fluid", "ms/step", "us/particle-step", "CG it/step", "compile (s)"], rows, notes)
 
