@@ -36,6 +36,9 @@ class Stop(Exception):
 
 
 def main():
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     import scipy.optimize
 
     import jaxmps

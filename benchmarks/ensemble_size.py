@@ -44,6 +44,9 @@ def study(scene_name, observable, options, t_end, mus, sizes, seed=3):
 
 
 def main():
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     rows = study("granular-collapse", "runout_m", dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6), 0.3,
                  np.linspace(0.30, 0.40, 21), [1, 2, 4, 8])
     rows += study("repose", "repose_angle_deg", dict(l0=0.01), 1.0, np.linspace(0.30, 0.50, 9), [1, 4])

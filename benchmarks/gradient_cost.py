@@ -39,6 +39,9 @@ def temp_bytes(fn, *args):
 
 
 def main():
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     import jax.numpy as jnp
 
     theta = jnp.asarray([0.4, 1.0], jnp.float32)

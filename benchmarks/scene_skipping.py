@@ -45,6 +45,9 @@ def time_steps(scene, steps=40):
 
 
 def main():
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     import jaxmps
 
     cases = [

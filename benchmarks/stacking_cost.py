@@ -59,6 +59,9 @@ def measure(scale, repeat):
 
 
 def main():
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     results = [measure(1.0, 20), measure(5.0, 3)]
     table = [[r["n_particles"], r["n_solid"], f"{r['stacking_ms']:.2f}", f"{r['step_implicit_ms']:.1f}",
               f"{r['stacking_share_implicit']:.1%}", f"{r['step_pairwise_ms']:.1f}"] for r in results]
