@@ -85,34 +85,12 @@ def gradient_correction_matrix(geometry: PairGeometry, w: jax.Array, n0: float, 
     """
     dim = geometry.displacement.shape[-1]
     coef = (dim / n0) * _inverse_square(geometry, w)
-    r = geometry.displacement
-    # an elementwise product and a sum over the slots (a batched [k] x [k, d] dot is several
-    # times slower on the CPU)
-    moment = jnp.sum(coef[..., None, None] * r[..., :, None] * r[..., None, :], axis=1)
-    adjugate, det = _adjugate_det(moment)
+    moment = jnp.einsum("nk,nkd,nke->nde", coef, geometry.displacement, geometry.displacement)
+    det = jnp.linalg.det(moment)
     ok = det > min_det
     eye = jnp.eye(dim, dtype=moment.dtype)
-    return jnp.where(ok[:, None, None], adjugate / jnp.where(ok, det, 1.0)[:, None, None], eye)
-
-
-def _adjugate_det(m: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Adjugate ``[n, d, d]`` and determinant ``[n]`` of 2 x 2 or 3 x 3 matrices, in closed form
-    (``inv = adj / det``; no batched LAPACK call for millions of tiny matrices)."""
-    if m.shape[-1] == 2:
-        a, b, c, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
-        adj = jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2)
-        return adj, a * d - b * c
-    cof = [[None] * 3 for _ in range(3)]
-    for i in range(3):
-        for j in range(3):
-            rows = [k for k in range(3) if k != i]
-            cols = [k for k in range(3) if k != j]
-            minor = (m[:, rows[0], cols[0]] * m[:, rows[1], cols[1]]
-                     - m[:, rows[0], cols[1]] * m[:, rows[1], cols[0]])
-            cof[i][j] = minor if (i + j) % 2 == 0 else -minor
-    adj = jnp.stack([jnp.stack([cof[j][i] for j in range(3)], -1) for i in range(3)], -2)  # transpose
-    det = m[:, 0, 0] * cof[0][0] + m[:, 0, 1] * cof[0][1] + m[:, 0, 2] * cof[0][2]
-    return adj, det
+    safe = jnp.where(ok[:, None, None], moment, eye)
+    return jnp.where(ok[:, None, None], jnp.linalg.inv(safe), eye)
 
 
 def symmetric_gradient(values, geometry: PairGeometry, w, n0: float, reference) -> jax.Array:
