@@ -169,13 +169,15 @@ STALL_FLOOR_EPS = 1000.0
 """CG counts a stall only once its residual is below this many machine epsilons of ``|b|``."""
 
 
-def _pcg(matvec, b, x0, precondition, atol, max_iter, stall_window=40):
+def _pcg(matvec, b, x0, precondition, atol, max_iter, stall_window=40, term_scale=None):
     """Preconditioned CG (``precondition``: ``r ↦ M⁻¹ r``, symmetric positive definite). Returns ``(x, iterations, residual_norm)``.
 
     Stops at ``|r| <= atol``, after ``max_iter`` iterations, or when the residual
     has stalled: not improved for ``stall_window`` iterations once it is within
-    round-off reach (below ``STALL_FLOOR_EPS`` machine epsilons of ``|b|``; float32
-    stalls near a relative residual of 1e-6, and iterating on only wastes time).
+    round-off reach, below ``STALL_FLOOR_EPS`` machine epsilons of ``term_scale``
+    (the size of the terms whose difference the residual is: ``|b|`` for a cold
+    start, ``|b| + 2 |D x0|`` warm-started; float32 stalls near a relative residual
+    of 1e-6 of it, and iterating on only lets round-off move the answer about).
     Above that floor a long climb of the residual is CG's normal non-monotone
     behaviour on a poorly conditioned system (a cold start on 80 x 80 particles
     rises for over 40 iterations before it falls), not a stall.
@@ -184,7 +186,8 @@ def _pcg(matvec, b, x0, precondition, atol, max_iter, stall_window=40):
     z0 = precondition(r0)
     rz0 = jnp.vdot(r0, z0)
     norm0 = jnp.linalg.norm(r0)
-    stall_floor = STALL_FLOOR_EPS * float(jnp.finfo(b.dtype).eps) * jnp.linalg.norm(b)
+    term_scale = jnp.linalg.norm(b) if term_scale is None else term_scale
+    stall_floor = STALL_FLOOR_EPS * float(jnp.finfo(b.dtype).eps) * term_scale
 
     def cond(carry):
         x, r, p, rz, k, rnorm, best, k_best = carry
@@ -230,7 +233,10 @@ def solve(spec: SolverSpec, tol: float, max_iter: int, system: PressureSystem, b
         ``(x, iterations, relative_residual)``.
     """
     atol = tol * jnp.linalg.norm(b)
-    x, k, rnorm = _pcg(functools.partial(apply, system), b, x0, preconditioner(spec, system), atol, max_iter)
+    # warm-started, the residual is the small difference of b and A x0, whose terms are ~|D x0|
+    term_scale = jnp.linalg.norm(b) + 2.0 * jnp.linalg.norm(system.diagonal * x0)
+    x, k, rnorm = _pcg(functools.partial(apply, system), b, x0, preconditioner(spec, system), atol, max_iter,
+                       term_scale=term_scale)
     bnorm = jnp.linalg.norm(b)
     rel = jnp.where(bnorm > 0, rnorm / jnp.where(bnorm > 0, bnorm, 1.0), 0.0)
     return x, k, rel

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 import jaxmps
 from jaxmps import multigrid as M
@@ -113,19 +112,6 @@ def test_multigrid_cg_reaches_the_jacobi_solution_in_fewer_iterations(dtype, tol
         assert it_m < 0.75 * it_j, (it_m, it_j)
 
 
-def test_solve_derivatives_with_multigrid_are_the_implicit_ones(x64):
-    spec, system, unknown, pos = _system("multigrid", n_side=12)
-    b = jnp.where(unknown, 1.0, 0.0)
-
-    def f(scale_w, scale_b):
-        s = P.PressureSystem(idx=system.idx, off=system.off * scale_w, diagonal=system.diagonal * scale_w,
-                             multigrid=system.multigrid)
-        x, _, _ = P.solve(spec, 1e-12, 500, s, b * scale_b, jnp.zeros_like(b))
-        return jnp.sum(x**2)
-
-    check_grads(f, (1.3, 0.7), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5)
-
-
 def test_dam_break_with_multigrid_follows_the_jacobi_run(x64):
     """The preconditioner changes how fast CG converges, not the flow (to the CG tolerance)."""
     finals = {}
@@ -187,3 +173,24 @@ def test_multigrid_without_positions_says_what_to_pass():
     w = pair_weights(geom, spec.re_laplacian * spec.l0)
     with pytest.raises(ValueError, match="position=.*cg_preconditioner='jacobi'"):
         P.build_system(spec, geom, w, unknown, jnp.asarray(1000.0), jnp.asarray(1e-3))
+
+
+def test_multigrid_solve_vmaps_over_sources_and_systems():
+    """A sweep batches whole systems (one per member): the hierarchy must batch with them."""
+    spec, system, unknown, pos = _system("multigrid", jnp.float32, n_side=40)
+    b = jnp.where(unknown, 1.0, 0.0)
+    scales = jnp.asarray([0.5, 1.0, 2.0])
+    systems = jax.tree_util.tree_map(lambda a: jnp.stack([a] * 3), system)
+    systems = P.PressureSystem(idx=systems.idx, off=systems.off * scales[:, None, None],
+                               diagonal=systems.diagonal * scales[:, None], multigrid=systems.multigrid)
+    solve = lambda s, rhs: P.solve(spec, 1e-5, 500, s, rhs, jnp.zeros_like(rhs))
+    batched, iterations, rel = jax.vmap(solve)(systems, jnp.stack([b] * 3))
+    for m in range(3):
+        # the coarse levels were stacked unscaled: a different, still SPD preconditioner per member,
+        # and each member converges to its own solution, A_m = scale_m A
+        one = jax.tree_util.tree_map(lambda a: a[m], systems)
+        x, _, _ = solve(one, b)
+        assert float(rel[m]) <= 1.5e-5
+        np.testing.assert_allclose(np.asarray(batched[m]), np.asarray(x), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(batched[m]) * float(scales[m]), np.asarray(batched[1]),
+                                   rtol=1e-3, atol=1e-6)

@@ -10,12 +10,13 @@ from jaxmps.operators import pair_weights
 from jaxmps.spec import SolverSpec
 
 
-def _system(dtype=jnp.float32, n_side=10, seed=0):
+def _system(dtype=jnp.float32, n_side=10, seed=0, preconditioner="auto"):
     l0 = 0.01
     rng = np.random.default_rng(seed)
     g = np.stack(np.meshgrid(*[np.arange(n_side) * l0] * 2, indexing="ij"), -1).reshape(-1, 2)
     pos = (g + rng.normal(scale=0.1 * l0, size=g.shape) + 2 * l0).astype(np.float64)
-    spec = SolverSpec(dim=2, l0=l0, domain_lo=(0.0, 0.0), domain_hi=((n_side + 4) * l0,) * 2)
+    spec = SolverSpec(dim=2, l0=l0, domain_lo=(0.0, 0.0), domain_hi=((n_side + 4) * l0,) * 2,
+                      cg_preconditioner=preconditioner)
     pos = jnp.asarray(pos, dtype)
     nbrs = make_neighbor_search(spec).allocate(pos)
     geom = pair_geometry(pos, nbrs.idx, far=1.0)
@@ -73,8 +74,10 @@ def test_cg_does_not_take_a_rising_residual_for_a_stall(dtype):
         assert np.linalg.norm(residual) <= 2e-5 * np.linalg.norm(np.asarray(b, np.float64))
 
 
-def test_solve_derivatives_are_implicit_and_correct(x64):
-    spec, geom, w, unknown, system = _system(jnp.float64, n_side=6)
+@pytest.mark.parametrize("preconditioner", ["jacobi", "multigrid"])
+def test_solve_derivatives_are_implicit_and_correct(x64, preconditioner):
+    spec, geom, w, unknown, system = _system(jnp.float64, n_side=12, preconditioner=preconditioner)
+    assert (system.multigrid is not None) == (preconditioner == "multigrid")
     b = jnp.where(unknown, 1.0, 0.0)
 
     def f(scale_w, scale_b):
