@@ -14,11 +14,12 @@ gathers, and coarsened again by pairing cells (``2^d`` children per parent).
 The coarsest grid (at most ``COARSEST_CELLS`` cells) is solved exactly with a
 dense inverse.
 
-One application of the preconditioner is a symmetric V-cycle (damped-Jacobi
-smoothing, the same number of sweeps before and after the coarse correction),
-so ``M⁻¹`` is symmetric positive definite and can precondition CG. Nothing is
-assembled at the particle level: the finest level uses the same ``[rows, k]``
-couplings as the pressure operator.
+The preconditioner is additive, ``M⁻¹ = ω D⁻¹ + P V Pᵀ``: Jacobi on the
+particles plus the coarse correction, where ``V`` is one symmetric V-cycle over
+the grids (damped-Jacobi smoothing, the same number of sweeps before and after
+each coarser correction). ``M⁻¹`` is symmetric positive definite and can
+precondition CG. Nothing is assembled at the particle level: the first grid is
+built from the same ``[rows, k]`` couplings as the pressure operator.
 
 Shapes: ``rows`` pressure rows, ``k`` neighbour slots, ``d`` dimensions; level
 ``l ≥ 1`` lives on a grid ``shape_l`` with ``prod(shape_l)`` cells.
@@ -81,26 +82,17 @@ def _offsets(dim: int, reach: int) -> list[tuple[int, ...]]:
     return list(itertools.product(range(-reach, reach + 1), repeat=dim))
 
 
-def _flat_offset(offset: jax.Array, reach: int) -> jax.Array:
-    """``[..., d]`` offsets in ``[-R, R]`` → flat stencil index (row-major, as :func:`_offsets`)."""
-    width = 2 * reach + 1
-    flat = jnp.zeros(offset.shape[:-1], jnp.int32)
-    for axis in range(offset.shape[-1]):
-        flat = flat * width + (offset[..., axis] + reach)
-    return flat
-
-
-def _flat_cell(coord: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-    flat = jnp.zeros(coord.shape[:-1], jnp.int32)
+def _flat_cell(coord, shape: tuple[int, ...]):
+    """``[..., d]`` grid coordinates (jax or numpy) → row-major flat index."""
+    flat = 0
     for axis, size in enumerate(shape):
         flat = flat * size + coord[..., axis]
     return flat
 
 
-def _shift(v: jax.Array, offset: tuple[int, ...], reach: int) -> jax.Array:
-    """``v[cell + offset]`` (zero outside the grid) for a grid array padded by ``reach``."""
-    index = tuple(slice(reach + o, reach + o + s) for o, s in zip(offset, v.shape))
-    return jnp.pad(v, reach)[index]
+def _flat_offset(offset, reach: int):
+    """``[..., d]`` offsets in ``[-R, R]`` → flat stencil index (the order of :func:`_offsets`)."""
+    return _flat_cell(offset + reach, (2 * reach + 1,) * offset.shape[-1])
 
 
 def stencil_apply(stencil: jax.Array, v: jax.Array, reach: int) -> jax.Array:
@@ -128,13 +120,9 @@ def coarsen_stencil(stencil: jax.Array, reach: int, coarse_reach: int) -> jax.Ar
     fine = _pad_even(stencil, 1)
     coarse_shape = tuple(n // 2 for n in fine.shape[1:])
     coarse = [jnp.zeros(coarse_shape, stencil.dtype) for _ in range((2 * coarse_reach + 1) ** dim)]
-    width = 2 * coarse_reach + 1
     for o_index, offset in enumerate(_offsets(dim, reach)):
         for sub in itertools.product((0, 1), repeat=dim):
-            parent = [(s + o) // 2 for s, o in zip(sub, offset)]
-            flat = 0
-            for p in parent:
-                flat = flat * width + (p + coarse_reach)
+            flat = int(_flat_offset(np.asarray([(s + o) // 2 for s, o in zip(sub, offset)]), coarse_reach))
             coarse[flat] = coarse[flat] + fine[(o_index,) + tuple(slice(s, None, 2) for s in sub)]
     return jnp.stack(coarse)
 

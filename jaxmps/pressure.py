@@ -152,7 +152,7 @@ def pressure_hierarchy(spec: SolverSpec) -> multigrid_lib.GridHierarchy:
 
 
 def preconditioner(spec: SolverSpec, system: PressureSystem):
-    """``r ↦ M⁻¹ r`` for CG: Jacobi, or one aggregation-multigrid V-cycle."""
+    """``r ↦ M⁻¹ r`` for CG: Jacobi, or Jacobi plus the aggregation-multigrid coarse correction."""
     inv_diag = 1.0 / system.diagonal
     if system.multigrid is None:
         return lambda r: inv_diag * r
@@ -166,11 +166,11 @@ def apply(system: PressureSystem, v: jax.Array) -> jax.Array:
 
 
 STALL_FLOOR_EPS = 1000.0
-"""CG counts a stall only once its residual is below this many machine epsilons of ``|b|``."""
+"""CG counts a stall only once its residual is below this many machine epsilons of the size of its terms."""
 
 
 def _pcg(matvec, b, x0, precondition, atol, max_iter, stall_window=40, term_scale=None):
-    """Preconditioned CG (``precondition``: ``r ↦ M⁻¹ r``, symmetric positive definite). Returns ``(x, iterations, residual_norm)``.
+    """Preconditioned CG (``precondition``: ``r ↦ M⁻¹ r``, SPD) → ``(x, iterations, residual_norm)``.
 
     Stops at ``|r| <= atol``, after ``max_iter`` iterations, or when the residual
     has stalled: not improved for ``stall_window`` iterations once it is within
