@@ -63,8 +63,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--l0", type=float, default=0.01)
     ap.add_argument("--t-end", type=float, default=0.5)
+    ap.add_argument("--stages", default="implicit,pairwise,viscoplastic",
+                    help="comma-separated friction_stage values to compare")
+    ap.add_argument("--name", default="slope_stability", help="results file name (without extension)")
     args = ap.parse_args()
-    stages, slopes, mus, height = ["implicit", "pairwise"], [10, 20, 30, 40], [0.2, 0.4, 0.8], 0.08
+    stages, slopes, mus, height = args.stages.split(","), [10, 20, 30, 40], [0.2, 0.4, 0.8], 0.08
     rows = run(stages, slopes, mus, args.l0, height, args.t_end)
     header = ["friction solve", "μ", "tan⁻¹ μ (deg)"] + [f"{s}° slope" for s in slopes]
     table = []
@@ -75,7 +78,7 @@ def main():
                 r = next(r for r in rows if r["stage"] == stage and r["mu"] == mu and r["slope_deg"] == s)
                 cells.append("holds" if r["holds"] else f"slumps to {r['final_angle_deg']:.1f}°")
             table.append([stage, mu, f"{math.degrees(math.atan(mu)):.1f}"] + cells)
-    write("slope_stability", dict(l0=args.l0, t_end=args.t_end, height=height, rows=rows), header, table,
+    write(args.name, dict(l0=args.l0, t_end=args.t_end, height=height, rows=rows), header, table,
           notes=f"Scene slope, heap height {height} m, l0 = {args.l0} m, {args.t_end} s from rest; stacking-weight "
                 f"normal force, C_w = 0.65, C_x = 1, own weight counted. 'holds': fewer than 5 % of the particles "
                 f"moved more than l0/2.")

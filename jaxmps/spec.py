@@ -15,7 +15,7 @@ from .kernels import lattice_constants
 PRESSURE_SOURCES = ("mixed", "original")
 GRADIENTS = ("min", "cmps")
 FRICTION_MODELS = ("none", "stacking", "pressure")
-FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise")
+FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise", "viscoplastic")
 FREE_SURFACES = ("virtual", "dirichlet")
 VIRTUAL_PRESSURES = ("zero", "ghost")
 CG_PRECONDITIONERS = ("auto", "jacobi", "multigrid")
@@ -96,7 +96,15 @@ class SolverSpec:
             projection, equal and opposite tangential impulses between contact pairs, each capped
             by ``μ`` times the pair's normal load (Coulomb friction at contacts), solved by
             ``friction_sweeps`` projected Jacobi sweeps.
+            ``"viscoplastic"`` (beyond the paper): after the projection, Coulomb friction as a
+            plastic viscosity ``ν = μ σ / (ρ |D'|)`` (``σ`` the normal stress: stacking weight per
+            particle face, or the pressure), capped at ``plastic_nu_max`` and solved implicitly
+            by CG; unlike the neighbour-mean condition it resists uniform shear, so a sliding
+            layer decelerates at the Coulomb rate.
         friction_sweeps: projected Jacobi sweeps of the ``"implicit"`` and ``"pairwise"`` friction solves.
+        plastic_nu_max: cap of the ``"viscoplastic"`` plastic viscosity (m²/s), where the material
+            barely deforms; larger values stiffen the linear solve.
+        plastic_max_iter: CG iteration cap of the ``"viscoplastic"`` solve (its tolerance is ``cg_tol``).
         stacking_includes_self: the stacking weight ``W_i`` counts particle ``i``'s own weight
             besides the weight above it (the load on the contacts beneath ``i``). With the paper's
             strictly-above reading (False) a surface particle has no friction at all, the free
@@ -140,6 +148,8 @@ class SolverSpec:
     friction: str = "none"
     friction_stage: str = "implicit"
     friction_sweeps: int = 30
+    plastic_nu_max: float = 50.0
+    plastic_max_iter: int = 400
     stacking_includes_self: bool = True
     has_fluid: bool = True
     has_solid: bool = False
@@ -174,6 +184,10 @@ class SolverSpec:
             fail("friction_stage", self.friction_stage, f"choose one of {FRICTION_STAGES}")
         if self.friction_sweeps < 1:
             fail("friction_sweeps", self.friction_sweeps, "need at least one sweep (30 is the default)")
+        if not (math.isfinite(self.plastic_nu_max) and self.plastic_nu_max > 0):
+            fail("plastic_nu_max", self.plastic_nu_max, "the plastic viscosity cap must be a positive finite m²/s")
+        if self.plastic_max_iter < 1:
+            fail("plastic_max_iter", self.plastic_max_iter, "need at least one CG iteration")
         if self.gradient not in GRADIENTS:
             fail("gradient", self.gradient, f"choose one of {GRADIENTS}")
         if self.free_surface not in FREE_SURFACES:

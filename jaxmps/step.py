@@ -31,7 +31,7 @@ from .kernels import flat_surface_ghost_table
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide
 from .physics.friction import (contact_crossing_constant, friction_acceleration, implicit_friction,
-                               pairwise_friction, stacking_weight)
+                               pairwise_friction, stacking_weight, viscoplastic_friction)
 from .physics.viscosity import viscous_acceleration
 from .spec import SolverSpec
 from .state import DUMMY, FLUID, SOLID, WALL, ParticleState
@@ -291,6 +291,19 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 budget = params.mu * normal_force(full_r_star, p, solid, params, rows) * dt / particle_mass(spec, rho)
                 du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap_f, budget,
                                        spec.friction_sweeps)
+                velocity = velocity + du
+                position = position + dt * du
+        elif spec.friction != "none" and spec.friction_stage == "viscoplastic":
+            with jax.named_scope("friction"):
+                solid = kind_all == SOLID
+                w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
+                w_grad_f = pair_weights(geometry, r_gradient, carries_j)
+                # normal stress: the stacking weight over a particle face, or the solved pressure itself
+                stress = normal_force(full_r_star, p, solid, params, rows) / l0 ** (spec.dim - 1)
+                moving_j = gather(kind_all <= SOLID, geometry)
+                du = viscoplastic_friction(_pad_rows(velocity, n), solid, moving_j, geometry, w_lap_f, w_grad_f,
+                                           stress, params.mu, rho, dt, n0_lap, lam, spec.n0_gradient,
+                                           spec.plastic_nu_max, spec.cg_tol, spec.plastic_max_iter)
                 velocity = velocity + du
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "pairwise":

@@ -189,7 +189,7 @@ def test_settled_pile_does_not_creep(settled_heap):
     assert np.all(x[:, 1] > -h) and np.all((x[:, 0] > -h) & (x[:, 0] < 0.8 + h))
 
 
-@pytest.mark.parametrize("stage", ["implicit", "pairwise"])
+@pytest.mark.parametrize("stage", ["implicit", "pairwise", "viscoplastic"])
 def test_grad_of_short_solid_rollout_wrt_mu_is_finite(stage):
     scene = _small("solid", mu=0.4, friction_stage=stage)
     search = make_neighbor_search(scene.spec)
@@ -340,3 +340,81 @@ def test_slope_scene_validates():
         jaxmps.build_scene("slope", slope_deg=5.0, height=0.12, floor_length=0.5)
     with pytest.raises(ValueError, match="friction_stage"):
         jaxmps.build_scene("slope", friction_stage="pairwize")
+
+
+def _viscoplastic_setup(floating):
+    """Repose column at l0 = 2 cm with random solid velocities: the inputs of viscoplastic_friction."""
+    from jaxmps.operators import pair_weights
+
+    scene, geometry, w_lap, solid, rows = _repose_pair_geometry()
+    spec = scene.spec
+    kind = np.asarray(scene.state.kind)
+    n = len(kind)
+    carries = jnp.asarray(kind != jaxmps.DUMMY) & (solid if floating else True)
+    w_lap = pair_weights(geometry, spec.re_laplacian * spec.l0, carries[geometry.idx])
+    w_grad = pair_weights(geometry, spec.re_gradient * spec.l0, carries[geometry.idx])
+    moving_j = jnp.asarray(kind <= jaxmps.SOLID)[geometry.idx]
+    rng = np.random.default_rng(3)
+    u = jnp.where(solid[:, None], jnp.asarray(rng.normal(0, 0.1, (n, 2)), jnp.float32), 0.0)
+    stress = jnp.full(rows, 1000.0 * 9.81 * 0.05, jnp.float32)  # ρ g h at h = 5 cm
+    return scene, geometry, w_lap, w_grad, moving_j, solid, rows, u, stress
+
+
+def _viscoplastic(mu, floating, nu_max=50.0):
+    from jaxmps.physics.friction import viscoplastic_friction
+
+    scene, geometry, w_lap, w_grad, moving_j, solid, rows, u, stress = _viscoplastic_setup(floating)
+    spec = scene.spec
+    du = viscoplastic_friction(u, solid, moving_j, geometry, w_lap, w_grad, stress, jnp.float32(mu),
+                               jnp.float32(1000.0), scene.params.dt, spec.n0_laplacian, spec.lambda_laplacian,
+                               spec.n0_gradient, nu_max, 1e-6, 2000)
+    return np.asarray(u)[:rows], np.asarray(du), np.asarray(solid)[:rows]
+
+
+def test_viscoplastic_friction_is_zero_without_friction_and_keeps_momentum_between_free_solids():
+    u, du, s = _viscoplastic(0.0, floating=True)
+    assert np.all(du == 0)
+    u, du, s = _viscoplastic(0.4, floating=True)
+    assert np.all(du[~s] == 0)  # walls are not moved
+    assert np.abs(du[s]).max() > 1e-3  # friction acted ...
+    assert np.abs(du[s].sum(axis=0)).max() < 1e-3 * np.abs(du).sum()  # ... as internal stresses: Σ Δu = 0
+    # a dissipative update: the kinetic energy falls
+    assert np.sum((u + du)[s] ** 2) < np.sum(u[s] ** 2)
+
+
+def test_viscoplastic_friction_locks_a_block_to_its_walls_at_the_viscosity_cap():
+    """μ σ / (ρ |D'|) far above the cap: the block is a fluid of viscosity ν_max = 1e4 m²/s held by the walls."""
+    u, du, s = _viscoplastic(1e6, floating=False, nu_max=1e4)
+    final = (u + du)[s]
+    assert np.abs(final).max() < 0.02 * np.abs(u[s]).max()
+
+
+def test_viscoplastic_sliding_layer_decelerates_at_the_coulomb_rate():
+    """A layer of R rows sliding at U over a floor stops as a block under Coulomb friction.
+
+    The basal shear stress is μ σ_base with the stacking stress σ_base = C_w (W + m g) / l0 of the bottom row,
+    W = 2 C_x (R - 1) m g (the binned strip counts 2 C_x columns), so the layer of mass ρ R l0 per unit
+    area decelerates at a = μ C_w g (2 C_x (R - 1) + 1) / R while its bottom row slides. The paper's
+    neighbour-mean condition (``implicit``) offers no resistance to the uniform shear above the floor and
+    decelerates at less than half this rate (2.25 against 4.68 m/s², measured), so this test separates the two.
+    """
+    rows, mu, U = 6, 0.4, 0.5
+    scene = jaxmps.build_scene("granular-collapse", l0=L0, width=0.4, height=rows * L0, floor_length=1.2, mu=mu,
+                               friction_stage="viscoplastic")
+    solid = np.asarray(scene.state.kind) == jaxmps.SOLID
+    velocity = np.asarray(scene.state.velocity).copy()
+    velocity[solid, 0] = U
+    import dataclasses
+
+    scene = dataclasses.replace(scene, state=scene.state.replace(velocity=jnp.asarray(velocity)))
+    r = simulate(scene, t_end=0.1, frame_dt=0.01, progress=False)
+    t = np.asarray(r.times)
+    u = np.asarray(r.frames["velocity"])[:, solid, 0]
+    start = np.asarray(scene.state.position)[solid]
+    bottom_mid = (start[:, 1] < L0) & (start[:, 0] > 0.1) & (start[:, 0] < 0.3)
+    # fit the layer's mean velocity once the shear zone has formed, while the bottom row still slides
+    fit = (t > 0.015) & (u[:, bottom_mid].mean(axis=1) > 0.1 * U)
+    assert fit.sum() >= 5
+    decel = -np.polyfit(t[fit], u[fit].mean(axis=1), 1)[0]
+    want = mu * float(scene.params.c_w) * 9.81 * (2 * float(scene.params.c_x) * (rows - 1) + 1) / rows
+    assert abs(decel / want - 1) < 0.10, f"deceleration {decel:.2f} m/s², Coulomb {want:.2f} m/s²"

@@ -317,3 +317,86 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
     zero = jnp.zeros(geometry.displacement.shape, velocity.dtype)
     impulse, _ = jax.lax.fori_loop(0, sweeps, sweep, (zero, zero))
     return jnp.where(own(solid, geometry)[:, None], jnp.sum(impulse, axis=1), 0.0)
+
+
+def strain_rate(velocity, geometry: PairGeometry, w_gradient, n0_gradient) -> jax.Array:
+    """Magnitude of the deviatoric strain rate ``|D'| = sqrt(2 D':D')`` → ``[rows]`` (1/s).
+
+    ``G_i = d/n0 Σ_j (u_j - u_i) ⊗ r_ij w_ij / |r_ij|²`` is the MPS velocity gradient (the gradient
+    model applied to each component), ``D = (G + Gᵀ)/2`` and ``D' = D - tr(D) I / d``; a simple
+    shear ``u_x = γ̇ y`` gives ``γ̇``. A small floor keeps ``sqrt`` off zero for differentiation.
+    """
+    dim = geometry.displacement.shape[-1]
+    du = gather(velocity, geometry) - own(velocity, geometry)[:, None, :]
+    coef = jnp.where(w_gradient > 0, w_gradient / geometry.distance**2, 0.0)
+    grad = (dim / n0_gradient) * jnp.einsum("nk,nka,nkb->nab", coef, du, geometry.displacement)
+    sym = 0.5 * (grad + jnp.swapaxes(grad, -1, -2))
+    trace = jnp.trace(sym, axis1=-2, axis2=-1)
+    dev = sym - trace[:, None, None] * jnp.eye(dim, dtype=sym.dtype) / dim
+    return jnp.sqrt(2.0 * jnp.sum(dev * dev, axis=(-2, -1)) + 1e-12)
+
+
+def viscoplastic_friction(velocity, solid, moving_j, geometry: PairGeometry, w_laplacian, w_gradient, normal_stress,
+                          mu, rho, dt, n0_laplacian, lam, n0_gradient, nu_max, tol, max_iter):
+    """Coulomb friction as a regularised plastic viscosity, solved implicitly: the velocity change ``[rows, dim]``.
+
+    Beyond the paper. A granular continuum that yields by Coulomb's law carries a shear stress
+    ``μ σ`` (``σ`` the normal stress) in the direction of its deviatoric strain rate, i.e. a
+    viscosity ``ν_i = μ σ_i / (ρ |D'_i|)`` (the constant-μ limit of the μ(I) rheology, Jop et al.
+    2006; Lagrée et al. 2011 for column collapse), capped at ``nu_max`` where the material barely
+    deforms. With ``ν_i`` frozen at this step's strain rate, the backward-Euler viscous update
+
+        v_i - dt 2d/(λ n0) Σ_j ν_ij (v_j - v_i) w_ij = u_i,   ν_ij = 2 ν_i ν_j / (ν_i + ν_j)
+
+    (the MPS Laplacian with a pair viscosity; walls at rest enter with ``ν_ij = ν_i``, no slip) is
+    symmetric positive definite and solved by Jacobi-preconditioned CG, differentiated implicitly.
+    Unlike the neighbour-mean condition, a variable ``ν`` resists uniform shear: in a layer sheared
+    one way, ``∇·(ν∇u) = μ ∂σ/∂y``, the Coulomb drag of the layer's weight.
+
+    Args:
+        velocity: ``[n, dim]`` velocities after the pressure projection (walls and dummies 0).
+        solid: ``[n]`` bool, particles that feel friction (the unknowns).
+        moving_j: ``[rows, k]`` bool, neighbour moves (its velocity is taken as given when not solid).
+        geometry: pair geometry (rows = particles with an equation).
+        w_laplacian: ``[rows, k]`` Laplacian weights over the neighbours that take part.
+        w_gradient: ``[rows, k]`` gradient weights (the strain rate).
+        normal_stress: ``[rows]`` normal stress ``σ_i`` (Pa).
+        mu: friction coefficient (traced).
+        rho, dt: density and time step (traced).
+        n0_laplacian, lam, n0_gradient: lattice constants.
+        nu_max: cap of the plastic viscosity (m²/s), static.
+        tol, max_iter: CG tolerance and iteration cap, static.
+    """
+    note_traced("friction")
+    dim = velocity.shape[-1]
+    rows = geometry.idx.shape[0]
+    n = velocity.shape[0]
+    is_solid = own(solid, geometry)
+    u_rows = own(velocity, geometry)
+    rate = strain_rate(velocity, geometry, w_gradient, n0_gradient)
+    sigma = jnp.maximum(normal_stress, 0.0)
+    nu = jnp.where(is_solid, jnp.minimum(mu * sigma / (rho * rate), nu_max), 0.0)
+    nu_all = jnp.concatenate([nu, jnp.zeros((n - rows,), nu.dtype)])
+    nu_j = gather(nu_all, geometry)
+    solid_j = gather(solid, geometry)
+    pair_nu = jnp.where(solid_j, 2.0 * nu[:, None] * nu_j / jnp.maximum(nu[:, None] + nu_j, 1e-30), nu[:, None])
+    coupling = dt * (2.0 * dim / (lam * n0_laplacian)) * pair_nu * w_laplacian  # [rows, k]
+    coupling = jnp.where(is_solid[:, None], coupling, 0.0)
+    diagonal = 1.0 + jnp.sum(coupling, axis=1)
+    unknown_j = solid_j & gather(jnp.concatenate([is_solid, jnp.zeros((n - rows,), bool)]), geometry)
+    off = jnp.where(unknown_j, coupling, 0.0)
+    # known neighbours (walls at rest, other moving kinds at their velocity) go to the right-hand side
+    given = jnp.where((~unknown_j & moving_j)[..., None], gather(velocity, geometry), 0.0)
+    rhs = jnp.where(is_solid[:, None], u_rows + jnp.einsum("nk,nkd->nd", coupling, given), 0.0)
+
+    def operator(v):
+        full = jnp.concatenate([v, jnp.zeros((n - rows, dim), v.dtype)])
+        return diagonal[:, None] * v - jnp.einsum("nk,nkd->nd", off, gather(full, geometry))
+
+    def preconditioner(r):
+        return r / diagonal[:, None]
+
+    x0 = jnp.where(is_solid[:, None], u_rows, 0.0)
+    v, _ = jax.scipy.sparse.linalg.cg(operator, rhs, x0=x0, tol=tol, maxiter=max_iter, M=preconditioner)
+    return jnp.where(is_solid[:, None], v - u_rows, 0.0)
+
