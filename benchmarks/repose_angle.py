@@ -27,13 +27,13 @@ from jaxmps.rollout import make_rollout
 from common import write
 
 
-def run(scene_name, options, mus, frictions, members, t_end):
+def run(scene_name, options, mus, frictions, members, t_end, stage="implicit"):
     import jax
 
     rows = []
     for friction in frictions:
         for mu in mus:
-            scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, **options)
+            scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, friction_stage=stage, **options)
             search = make_neighbor_search(scene.spec)
             nbrs = search.allocate(scene.state.position, extra_capacity=16)
             n_steps = int(round(t_end / float(scene.params.dt)))
@@ -64,20 +64,22 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--members", type=int, default=3)
+    ap.add_argument("--stage", default="implicit", help="friction_stage (implicit, pairwise, viscoplastic, ...)")
     args = ap.parse_args()
     mus = [0.1, 0.2, 0.3, 0.4, 0.6, 0.8]
     if args.quick:
         name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
     else:
         name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
-    rows = run(name, options, mus, ["stacking", "pressure"], args.members, t_end)
+    rows = run(name, options, mus, ["stacking", "pressure"], args.members, t_end, args.stage)
     table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}", r["glover_deg"],
               r["force_balance_deg"], r["max_speed_final"], r["runout_m"]] for r in rows]
-    write("repose_angle" + ("_quick" if args.quick else ""),
-          dict(scene=name, options=options, t_end=t_end, members=args.members, rows=rows),
+    write("repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage),
+          dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage, rows=rows),
           ["normal force", "μ", "θ (deg, mean ± std)", "tan θ = μ (deg)", "force balance (deg)", "max speed end (m/s)",
            "run-out (m)"], table,
-          notes=f"Scene {name} {options}, t = {t_end} s, {args.members} perturbed initial conditions per row.")
+          notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
+                f"initial conditions per row.")
 
 
 if __name__ == "__main__":
