@@ -109,6 +109,9 @@ class SolverSpec:
             besides the weight above it (the load on the contacts beneath ``i``). With the paper's
             strictly-above reading (False) a surface particle has no friction at all, the free
             surface is a frictionless boundary, and the bulk shears under it without resistance.
+            With ``friction="pressure"`` it adds the half particle between the centre (where ``P``
+            lives) and the lower face, ``ρ |g| l0 / 2``: without it the P ≈ 0 rows of a thin layer
+            slide without friction and a spread heap never stops.
         has_fluid: the scene contains fluid particles.
         has_solid: the scene contains solid (granular) particles.
         domain_lo: lower corner of the region particles live in (m).

@@ -136,7 +136,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 weight = weight + mass * g_norm * solid[:rows]
             return params.c_w * weight
         # "pressure": Coulomb friction with the solved pressure on one particle face
-        return pressure_rows * l0 ** (spec.dim - 1)
+        face = pressure_rows
+        if spec.stacking_includes_self:
+            # P sits at the particle's centre; its lower face also carries the half particle above that
+            face = face + 0.5 * params.rho * jnp.linalg.norm(params.gravity) * l0
+        return face * l0 ** (spec.dim - 1)
 
     def friction(velocity, position, pressure_rows, kind_all, geometry, w_lap, params, rows):
         """Friction acceleration of the solid rows (the paper's §4) → ``[rows, dim]``."""
