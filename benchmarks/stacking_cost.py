@@ -3,8 +3,8 @@
     python benchmarks/stacking_cost.py
 
 The solid dam break (the paper's geometry at l0 = 5 mm, scaled up for the large size). Times, after
-compilation, the O(n log n) stacking weight alone and the whole step with the implicit and the
-pairwise friction solves, over the same steps from the start of the collapse.
+compilation, the O(n log n) stacking weight alone and the whole step with the implicit, the
+pairwise and the viscoplastic friction solves, over the same steps from the start of the collapse.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def measure(scale, repeat):
     from jaxmps.step import make_step
 
     rows = {}
-    for stage in ("implicit", "pairwise"):
+    for stage in ("implicit", "pairwise", "viscoplastic"):
         scene = jaxmps.build_scene("dam-break", material="solid", l0=0.005, width=0.15 * scale, height=0.30 * scale,
                                    tank_width=0.60 * scale, tank_height=0.45 * scale, friction_stage=stage)
         spec, params, state = scene.spec, scene.params, scene.state
@@ -64,10 +64,11 @@ def main():
     argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     results = [measure(1.0, 20), measure(5.0, 3)]
     table = [[r["n_particles"], r["n_solid"], f"{r['stacking_ms']:.2f}", f"{r['step_implicit_ms']:.1f}",
-              f"{r['stacking_share_implicit']:.1%}", f"{r['step_pairwise_ms']:.1f}"] for r in results]
+              f"{r['stacking_share_implicit']:.1%}", f"{r['step_pairwise_ms']:.1f}", f"{r['step_viscoplastic_ms']:.1f}"]
+             for r in results]
     common.write("stacking_cost", dict(rows=results),
                  ["particles", "solid", "stacking weight (ms)", "step, implicit friction (ms)", "stacking share",
-                  "step, pairwise friction (ms)"], table,
+                  "step, pairwise friction (ms)", "step, viscoplastic friction (ms)"], table,
                  notes="Solid dam break at l0 = 5 mm (paper geometry, and scaled 5× in each direction), one step from "
                        "rest, timed after compilation; the step includes the CG pressure solve.")
 
