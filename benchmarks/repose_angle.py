@@ -65,8 +65,9 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--members", type=int, default=3)
     ap.add_argument("--stage", default="implicit", help="friction_stage (implicit, pairwise, viscoplastic, ...)")
+    ap.add_argument("--mus", default="0.1,0.2,0.3,0.4,0.6,0.8", help="comma-separated friction coefficients")
     args = ap.parse_args()
-    mus = [0.1, 0.2, 0.3, 0.4, 0.6, 0.8]
+    mus = [float(m) for m in args.mus.split(",")]
     if args.quick:
         name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
     else:
