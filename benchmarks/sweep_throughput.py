@@ -4,7 +4,10 @@
 
 Throughput = members × simulated seconds per wall second, after compilation
 (each configuration is run once to compile, then timed). The scene is the
-paper's dam break at l0 = 1 cm with nu varied across members.
+paper's dam break at l0 = 1 cm with nu varied across members. Three ways to run
+a batch: the whole batch vmapped in lockstep (``vmap_width=None``), members one
+after another inside one compiled program (``lax.map``, ``vmap_width=1``, the
+CPU default of :func:`jaxmps.sweep`), and a Python loop over a jitted rollout.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ def main():
     import jaxmps
     from jaxmps.neighbors import make_neighbor_search
     from jaxmps.rollout import make_rollout
-    from jaxmps.sweep import _batched_params
+    from jaxmps.sweep import _batched_params, grouped_runner
 
     scene = jaxmps.build_scene("dam-break", l0=args.l0)
     search = make_neighbor_search(scene.spec)
@@ -41,7 +44,9 @@ def main():
     rollout = make_rollout(scene.spec, search, n_steps)
     batched_rollout = make_rollout(scene.spec, search, n_steps, axis_name="batch")
     single = jax.jit(lambda p: rollout(scene.state, nbrs, p))
-    batched = jax.jit(jax.vmap(lambda p: batched_rollout(scene.state, nbrs, p), axis_name="batch"))
+    group = jax.vmap(lambda p: batched_rollout(scene.state, nbrs, p), axis_name="batch")
+    batched = jax.jit(group)
+    mapped = jax.jit(grouped_runner(group, 1))
     rows, results = [], []
     for size in [int(s) for s in args.sizes.split(",")]:
         members = [dict(nu=float(v)) for v in np.geomspace(1e-6, 1e-2, size)]
@@ -51,6 +56,10 @@ def main():
         final, flags = batched(params)
         jax.block_until_ready(final)
         t_batch = time.perf_counter() - t0
+        jax.block_until_ready(mapped(params))  # compile
+        t0 = time.perf_counter()
+        jax.block_until_ready(mapped(params))
+        t_map = time.perf_counter() - t0
         jax.block_until_ready(single(scene.params))  # compile once
         t0 = time.perf_counter()
         for m in members:
@@ -58,18 +67,21 @@ def main():
         jax.block_until_ready(out)
         t_loop = time.perf_counter() - t0
         sim = size * n_steps * float(scene.params.dt)
-        r = dict(batch=size, wall_batch_s=t_batch, wall_loop_s=t_loop, throughput_batch=sim / t_batch,
-                 throughput_loop=sim / t_loop, speedup=t_loop / t_batch, overflow=bool(np.any(np.asarray(flags) & 1)))
+        r = dict(batch=size, wall_batch_s=t_batch, wall_map_s=t_map, wall_loop_s=t_loop,
+                 throughput_batch=sim / t_batch, throughput_map=sim / t_map, throughput_loop=sim / t_loop,
+                 speedup=t_loop / t_batch, speedup_map=t_loop / t_map, overflow=bool(np.any(np.asarray(flags) & 1)))
         results.append(r)
-        rows.append([size, t_batch, t_loop, r["throughput_batch"], r["throughput_loop"], r["speedup"]])
+        rows.append([size, t_batch, t_map, t_loop, r["throughput_batch"], r["throughput_map"], r["throughput_loop"],
+                     r["speedup"], r["speedup_map"]])
         print(rows[-1], flush=True)
     notes = (f"dam break at l0 = {args.l0} m ({scene.state.n_particles} particles), {n_steps} steps "
              f"({args.t_end} s) per member, nu varied 1e-6..1e-2. The neighbour rebuild is decided once per batch "
              f"(a collective over the vmapped axis keeps jax-md's branch a branch); the CG while-loop runs to the "
-             f"slowest member's iteration count.")
+             f"slowest member's iteration count. 'map': the members one after another inside one compiled "
+             f"program (lax.map over single-member vmaps), the sweep's CPU default.")
     common.write("sweep_throughput", dict(sizes=results, particles=scene.state.n_particles, steps=n_steps),
-                 ["batch", "wall batch (s)", "wall loop (s)", "member-sim-s per s (batch)",
-                  "member-sim-s per s (loop)", "loop/batch"], rows, notes)
+                 ["batch", "wall vmap (s)", "wall map (s)", "wall loop (s)", "member-sim-s per s (vmap)",
+                  "member-sim-s per s (map)", "member-sim-s per s (loop)", "loop/vmap", "loop/map"], rows, notes)
 
 
 if __name__ == "__main__":

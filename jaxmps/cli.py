@@ -113,7 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default=None, help="output folder (default runs/SCENE-sweep)")
     sw.add_argument("--l0", type=float, default=None)
     sw.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
-    sw.add_argument("--batch-size", type=int, default=None)
+    sw.add_argument("--batch-size", type=int, default=None, help="members per compiled batch (default: all)")
+    sw.add_argument("--vmap-width", default="auto", metavar="auto|all|N",
+                    help="members stepped in lockstep under vmap (default auto: one per device on CPUs, where a "
+                         "wide vmap is slower than a loop; the whole batch on GPUs)")
 
     cal = sub.add_parser(
         "calibrate", help="fit traced parameters (mu, c_w, ...) to measured observables by gradient descent",
@@ -192,7 +195,14 @@ def _cmd_sweep(args) -> int:
         options["l0"] = args.l0
     grid = dict(parse_grid(g) for g in args.grid)
     out = args.out or f"runs/{args.scene}-sweep"
-    rows = sweep(args.scene, grid, args.t_end, out_dir=out, batch_size=args.batch_size, **options)
+    width = args.vmap_width
+    if width not in ("auto", "all"):
+        try:
+            width = int(width)
+        except ValueError:
+            raise SystemExit(f"jaxmps sweep: --vmap-width={width!r}: give auto, all or a positive integer") from None
+    rows = sweep(args.scene, grid, args.t_end, out_dir=out, batch_size=args.batch_size,
+                 vmap_width=None if width == "all" else width, **options)
     plot_sweep(out, rows, list(grid))
     print(f"jaxmps: {len(rows)} members -> {out}/sweep.csv, sweep.h5, sweep.png")
     return 0

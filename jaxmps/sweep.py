@@ -14,6 +14,10 @@ is reallocated larger for the whole batch and the batch is re-run. All members
 take the same number of steps: members that come to rest early keep being
 stepped (cheaply, since their pressure solve is warm) until the batch ends —
 under ``vmap`` a member cannot leave the compiled loop early.
+
+On CPUs the members of a batch run one device-width group at a time inside the
+same compiled program (``lax.map`` over ``vmap``-ped groups, see
+:func:`default_vmap_width`): there a wide ``vmap`` is slower than a loop.
 """
 
 from __future__ import annotations
@@ -104,8 +108,46 @@ def _mesh():
     return Mesh(np.asarray(jax.devices()), ("batch",))
 
 
+def default_vmap_width(n_dev: int) -> int | None:
+    """Members stepped in lockstep by default: one per device on CPUs, the whole batch elsewhere (None).
+
+    On a CPU a vmapped batch multiplies the working set of the neighbour gathers (the particle
+    arrays and the ``[rows, k]`` index table of every member) past the caches, and the lockstep
+    CG runs to the slowest member: measured, a batch of 2-16 members is 0.79-0.92x a serial loop
+    (``benchmarks/sweep_throughput.py``). Members run one after another inside the same compiled
+    program (``lax.map``) are not slower than the loop.
+    """
+    return n_dev if jax.default_backend() == "cpu" else None
+
+
+def grouped_runner(run_group, width: int):
+    """``run(params)`` over a batch ``[size, ...]``: ``lax.map`` over groups of ``width`` vmapped members.
+
+    ``run_group`` maps a ``[width, ...]`` batch. Member ``i`` of the group ``g`` is batch member
+    ``i * groups + g``, so a batch sharded in contiguous blocks over the devices keeps each
+    group's members spread over all of them.
+    """
+
+    def run(params):
+        size = jax.tree.leaves(params)[0].shape[0]
+        if width >= size:
+            return run_group(params)
+        groups = size // width
+
+        def to_groups(x):
+            return jnp.swapaxes(x.reshape((width, groups) + x.shape[1:]), 0, 1)
+
+        def from_groups(x):
+            return jnp.swapaxes(x, 0, 1).reshape((size,) + x.shape[2:])
+
+        out = jax.lax.map(run_group, jax.tree.map(to_groups, params))
+        return jax.tree.map(from_groups, out)
+
+    return run
+
+
 def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size: int | None = None,
-          shard: bool = True, **scene_options) -> list[dict]:
+          shard: bool = True, vmap_width: int | None | str = "auto", **scene_options) -> list[dict]:
     """Runs every combination of ``grid`` values of scene ``scene_name`` to ``t_end``.
 
     Args:
@@ -117,6 +159,10 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
             resumes: members already in ``sweep.csv`` are not run again.
         batch_size: members per compiled batch (default: all, rounded up to the device count).
         shard: shard each batch over all devices along the batch axis.
+        vmap_width: members stepped in lockstep under ``vmap``; a batch runs as ``lax.map`` over
+            groups of this many (a multiple of the device count). ``None``: the whole batch at
+            once; ``"auto"`` (default): :func:`default_vmap_width` (one member per device on
+            CPUs, where a wide vmap is slower than a loop; the whole batch on GPUs).
         **scene_options: options of the scene (``l0``, geometry, spec settings, base parameters).
 
     Returns:
@@ -139,6 +185,13 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
     n_dev = len(jax.devices()) if shard else 1
     size = batch_size or len(todo) or 1
     size = int(math.ceil(size / n_dev) * n_dev)
+    width = default_vmap_width(n_dev) if vmap_width == "auto" else vmap_width
+    width = size if width is None else int(width)
+    if width < 1 or width % n_dev or size % width:
+        if vmap_width != "auto":
+            raise ValueError(f"vmap_width={vmap_width!r}: must be a positive multiple of the device count ({n_dev}) "
+                             f"that divides the batch size ({size}); or None for the whole batch")
+        width = size
     extra = 8
     results = list(done)
     while todo:
@@ -148,7 +201,8 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
         while True:
             nbrs = search.allocate(scene.state.position, extra_capacity=extra)
             rollout = make_rollout(scene.spec, search, n_steps, axis_name="batch")
-            run = jax.jit(jax.vmap(lambda p: rollout(scene.state, nbrs, p), axis_name="batch"))
+            group = jax.vmap(lambda p: rollout(scene.state, nbrs, p), axis_name="batch")
+            run = jax.jit(grouped_runner(group, width))
             if shard and n_dev > 1:
                 sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
                 params = jax.device_put(params, sharding)

@@ -16,8 +16,10 @@ SCENE = dict(l0=0.02, width=0.1, height=0.2, tank_width=0.3, tank_height=0.3)
 GRID = {"nu": [1e-6, 2e-3, 5e-3, 1e-2]}
 
 
-def test_vmapped_sweep_equals_a_serial_loop():
-    rows = sweep("dam-break", GRID, t_end=0.06, shard=False, **SCENE)
+@pytest.mark.parametrize("vmap_width", ["auto", None, 2])
+def test_vmapped_sweep_equals_a_serial_loop(vmap_width):
+    """Whole batch vmapped (None), two lockstep groups of two (2), or the CPU default (one member at a time)."""
+    rows = sweep("dam-break", GRID, t_end=0.06, shard=False, vmap_width=vmap_width, **SCENE)
     scene = jaxmps.build_scene("dam-break", **SCENE)
     search = make_neighbor_search(scene.spec)
     nbrs = search.allocate(scene.state.position, extra_capacity=8)
@@ -56,6 +58,11 @@ def test_sweep_writes_csv_and_resumes_without_rerunning(tmp_path):
     bigger = {"nu": [1e-6, 1e-2, 5e-3]}
     rows2 = sweep("dam-break", bigger, t_end=0.02, out_dir=tmp_path, shard=False, **SCENE)
     assert len(rows2) == 3 and rows2[:2] == [{k: float(v) for k, v in r.items()} for r in rows]
+
+
+def test_vmap_width_must_divide_the_batch():
+    with pytest.raises(ValueError, match="vmap_width=3"):
+        sweep("dam-break", GRID, t_end=0.01, shard=False, vmap_width=3, **SCENE)
 
 
 def test_grid_parsing_and_errors():
