@@ -383,10 +383,9 @@ def viscoplastic_friction(velocity, solid, moving_j, geometry: PairGeometry, w_l
     coupling = dt * (2.0 * dim / (lam * n0_laplacian)) * pair_nu * w_laplacian  # [rows, k]
     coupling = jnp.where(is_solid[:, None], coupling, 0.0)
     diagonal = 1.0 + jnp.sum(coupling, axis=1)
-    unknown_j = solid_j & gather(jnp.concatenate([is_solid, jnp.zeros((n - rows,), bool)]), geometry)
-    off = jnp.where(unknown_j, coupling, 0.0)
+    off = jnp.where(solid_j, coupling, 0.0)  # solid neighbours are unknowns (solids are never trailing dummies)
     # known neighbours (walls at rest, other moving kinds at their velocity) go to the right-hand side
-    given = jnp.where((~unknown_j & moving_j)[..., None], gather(velocity, geometry), 0.0)
+    given = jnp.where((~solid_j & moving_j)[..., None], gather(velocity, geometry), 0.0)
     rhs = jnp.where(is_solid[:, None], u_rows + jnp.einsum("nk,nkd->nd", coupling, given), 0.0)
 
     def operator(v):
