@@ -7,7 +7,8 @@ Throughput = members × simulated seconds per wall second, after compilation
 paper's dam break at l0 = 1 cm with nu varied across members. Three ways to run
 a batch: the whole batch vmapped in lockstep (``vmap_width=None``), members one
 after another inside one compiled program (``lax.map``, ``vmap_width=1``, the
-CPU default of :func:`jaxmps.sweep`), and a Python loop over a jitted rollout.
+CPU default of :func:`jaxmps.sweep`, the plain rollout under ``lax.map``), and a Python loop over a
+jitted rollout.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def main():
     import jaxmps
     from jaxmps.neighbors import make_neighbor_search
     from jaxmps.rollout import make_rollout
-    from jaxmps.sweep import _batched_params, grouped_runner
+    from jaxmps.sweep import _batched_params, batch_runner
 
     scene = jaxmps.build_scene("dam-break", l0=args.l0)
     search = make_neighbor_search(scene.spec)
@@ -46,7 +47,7 @@ def main():
     single = jax.jit(lambda p: rollout(scene.state, nbrs, p))
     group = jax.vmap(lambda p: batched_rollout(scene.state, nbrs, p), axis_name="batch")
     batched = jax.jit(group)
-    mapped = jax.jit(grouped_runner(group, 1))
+    mapped = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, 1))
     rows, results = [], []
     for size in [int(s) for s in args.sizes.split(",")]:
         members = [dict(nu=float(v)) for v in np.geomspace(1e-6, 1e-2, size)]
@@ -78,7 +79,7 @@ def main():
              f"({args.t_end} s) per member, nu varied 1e-6..1e-2. The neighbour rebuild is decided once per batch "
              f"(a collective over the vmapped axis keeps jax-md's branch a branch); the CG while-loop runs to the "
              f"slowest member's iteration count. 'map': the members one after another inside one compiled "
-             f"program (lax.map over single-member vmaps), the sweep's CPU default.")
+             f"program (lax.map over the plain rollout), the sweep's CPU default.")
     common.write("sweep_throughput", dict(sizes=results, particles=scene.state.n_particles, steps=n_steps),
                  ["batch", "wall vmap (s)", "wall map (s)", "wall loop (s)", "member-sim-s per s (vmap)",
                   "member-sim-s per s (map)", "member-sim-s per s (loop)", "loop/vmap", "loop/map"], rows, notes)

@@ -113,9 +113,9 @@ def default_vmap_width(n_dev: int) -> int | None:
 
     On a CPU a vmapped batch multiplies the working set of the neighbour gathers (the particle
     arrays and the ``[rows, k]`` index table of every member) past the caches, and the lockstep
-    CG runs to the slowest member: measured, a batch of 2-16 members is 0.79-0.92x a serial loop
+    CG runs to the slowest member: measured, a batch of 8-32 members is 0.7-0.9x a serial loop
     (``benchmarks/sweep_throughput.py``). Members run one after another inside the same compiled
-    program (``lax.map``) are not slower than the loop.
+    program (``lax.map`` over the plain rollout) keep the loop's speed without its dispatches.
     """
     return n_dev if jax.default_backend() == "cpu" else None
 
@@ -144,6 +144,24 @@ def grouped_runner(run_group, width: int):
         return jax.tree.map(from_groups, out)
 
     return run
+
+
+def batch_runner(spec, search, n_steps: int, state, nbrs, width: int):
+    """``run(params [size, ...]) -> (final, flags)`` in groups of ``width`` lockstep members (jit it).
+
+    A group of one runs the plain rollout, not a size-1 ``vmap``: on the CPU a neighbour gather
+    with a batch dimension of one is several times slower than the plain gather.
+    """
+    if width == 1:
+        rollout = make_rollout(spec, search, n_steps)
+
+        def group(params):
+            out = rollout(state, nbrs, jax.tree.map(lambda x: x[0], params))
+            return jax.tree.map(lambda x: x[None], out)
+    else:
+        rollout = make_rollout(spec, search, n_steps, axis_name="batch")
+        group = jax.vmap(lambda p: rollout(state, nbrs, p), axis_name="batch")
+    return grouped_runner(group, width)
 
 
 def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size: int | None = None,
@@ -200,9 +218,7 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
         params = _batched_params(scene.params, padded)
         while True:
             nbrs = search.allocate(scene.state.position, extra_capacity=extra)
-            rollout = make_rollout(scene.spec, search, n_steps, axis_name="batch")
-            group = jax.vmap(lambda p: rollout(scene.state, nbrs, p), axis_name="batch")
-            run = jax.jit(grouped_runner(group, width))
+            run = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width))
             if shard and n_dev > 1:
                 sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
                 params = jax.device_put(params, sharding)
