@@ -284,28 +284,25 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         if spec.friction != "none" and spec.friction_stage == "projected":
             # Static friction against this step's sliding: applied to the projected velocities, so it can
             # cancel what gravity and pressure did in the same step (and never more: the cap).
-            w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
-            a_f = friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, w_lap_f, params, rows)
+            # the pressure equation's Laplacian weights: same configuration, same neighbours
+            a_f = friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, w_lap, params, rows)
             velocity = velocity + dt * a_f
             position = position + dt * dt * a_f
         elif spec.friction != "none" and spec.friction_stage == "implicit":
             with jax.named_scope("friction"):
                 solid = kind_all == SOLID
-                w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
                 budget = params.mu * normal_force(full_r_star, p, solid, params, rows) * dt / particle_mass(spec, rho)
-                du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap_f, budget,
+                du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap, budget,
                                        spec.friction_sweeps)
                 velocity = velocity + du
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "viscoplastic":
             with jax.named_scope("friction"):
                 solid = kind_all == SOLID
-                w_lap_f = pair_weights(geometry, r_laplacian, carries_j)
-                w_grad_f = pair_weights(geometry, r_gradient, carries_j)
                 # normal stress: the stacking weight over a particle face, or the solved pressure itself
                 stress = normal_force(full_r_star, p, solid, params, rows) / l0 ** (spec.dim - 1)
                 moving_j = gather(kind_all <= SOLID, geometry)
-                du = viscoplastic_friction(_pad_rows(velocity, n), solid, moving_j, geometry, w_lap_f, w_grad_f,
+                du = viscoplastic_friction(_pad_rows(velocity, n), solid, moving_j, geometry, w_lap, w_gradient,
                                            stress, params.mu, rho, dt, n0_lap, lam, spec.n0_gradient,
                                            spec.plastic_nu_max, spec.cg_tol, spec.plastic_max_iter)
                 velocity = velocity + du

@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 
 from ..neighbors import PairGeometry, gather, own
-from ..operators import laplacian
+from ..operators import _inverse_square, laplacian
 from . import note_traced
 
 # Column bins of width l0 whose edges sit on multiples of l0 from the domain corner, so lattice
@@ -328,7 +328,7 @@ def strain_rate(velocity, geometry: PairGeometry, w_gradient, n0_gradient) -> ja
     """
     dim = geometry.displacement.shape[-1]
     du = gather(velocity, geometry) - own(velocity, geometry)[:, None, :]
-    coef = jnp.where(w_gradient > 0, w_gradient / geometry.distance**2, 0.0)
+    coef = _inverse_square(geometry, w_gradient)
     grad = (dim / n0_gradient) * jnp.einsum("nk,nka,nkb->nab", coef, du, geometry.displacement)
     sym = 0.5 * (grad + jnp.swapaxes(grad, -1, -2))
     trace = jnp.trace(sym, axis1=-2, axis2=-1)
