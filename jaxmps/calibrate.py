@@ -4,7 +4,9 @@
 >>> result.fitted["mu"]
 
 The objective is the mean over a small ensemble of slightly perturbed initial
-conditions (one ``vmap``-ped rollout): granular flow is chaotic particle by
+conditions, run inside one compiled program (on the CPU one member after another
+under ``lax.map``, elsewhere all members ``vmap``-ped in lockstep; ``vmap_width``
+of :func:`make_objective`): granular flow is chaotic particle by
 particle, and the ensemble mean is the smooth quantity a measurement
 constrains. Each observable is a differentiable (soft) version of the
 reported one, a JAX function of the final state
@@ -51,7 +53,7 @@ import numpy as np
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .physics.friction import MAX_CX
-from .rollout import make_rollout
+from .rollout import default_vmap_width, make_batch_runner, make_rollout
 from .scenes import Scene, build_scene
 from .step import ERROR_MESSAGES, NEIGHBOR_OVERFLOW
 
@@ -162,7 +164,9 @@ class EnsembleObjective:
 
     ``value(theta)`` → ``[n_obs]`` means; ``jacobian(theta)`` → (means ``[n_obs]``, ``[n_obs, n_fit]``)
     in forward mode; ``members(theta)`` → ``[members, n_obs]``. ``theta`` is the vector of fitted
-    parameter values (in their natural units, ordered as ``fit``).
+    parameter values (in their natural units, ordered as ``fit``). ``vmap_width``: members
+    stepped in lockstep under ``vmap`` (groups run one after another); ``"auto"``: one on the
+    CPU, all of them elsewhere (:func:`jaxmps.rollout.default_vmap_width`).
     """
 
     scene: Scene
@@ -171,6 +175,7 @@ class EnsembleObjective:
     n_steps: int
     positions: jax.Array
     checkpoint_every: int | None
+    vmap_width: int | None | str = "auto"
     extra_capacity: int = 8
     evaluations: int = 0
     member_rollouts: int = 0
@@ -182,19 +187,26 @@ class EnsembleObjective:
         scene = self.scene
         search = make_neighbor_search(scene.spec)
         nbrs = search.allocate(scene.state.position, extra_capacity=self.extra_capacity)
-        rollout = make_rollout(scene.spec, search, self.n_steps, checkpoint_every=self.checkpoint_every,
-                               axis_name="ensemble")
         fns = [soft_observable(o, scene) for o in self.observables]
         base = scene.params
         fit = self.fit
-
-        def member(position, theta):
-            params = base.replace(**{name: theta[i].astype(getattr(base, name).dtype) for i, name in enumerate(fit)})
-            state, flags = rollout(scene.state.replace(position=position), nbrs, params)
-            return jnp.stack([f(state.position, state.velocity) for f in fns]), flags
+        n_members = int(self.positions.shape[0])
+        width = default_vmap_width(1) if self.vmap_width == "auto" else self.vmap_width
 
         def ensemble(theta):
-            values, flags = jax.vmap(member, in_axes=(0, None), axis_name="ensemble")(self.positions, theta)
+            params = base.replace(**{name: theta[i].astype(getattr(base, name).dtype) for i, name in enumerate(fit)})
+
+            def make_member(axis_name):
+                rollout = make_rollout(scene.spec, search, self.n_steps, checkpoint_every=self.checkpoint_every,
+                                       axis_name=axis_name)
+
+                def member(position):
+                    state, flags = rollout(scene.state.replace(position=position), nbrs, params)
+                    return jnp.stack([f(state.position, state.velocity) for f in fns]), flags
+                return member
+
+            run = make_batch_runner(make_member, n_members if width is None else min(width, n_members), "ensemble")
+            values, flags = run(self.positions)
             mean = jnp.mean(values, axis=0)
             return mean, (mean, values, flags)
 
@@ -250,7 +262,8 @@ class EnsembleObjective:
 
 
 def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str], t_end: float, *, members: int = 4,
-                   amplitude: float = 0.05, seed: int = 0, checkpoint_every: int | None = None) -> EnsembleObjective:
+                   amplitude: float = 0.05, seed: int = 0, checkpoint_every: int | None = None,
+                   vmap_width: int | None | str = "auto") -> EnsembleObjective:
     """Builds the :class:`EnsembleObjective` of ``scene`` after ``t_end`` seconds."""
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} s: must be a positive finite time")
@@ -262,8 +275,12 @@ def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str],
     for name in fit:
         _check_in_bounds(name, float(getattr(scene.params, name)))
     n_steps = max(1, int(round(t_end / float(scene.params.dt))))
+    if vmap_width not in ("auto", None) and not (isinstance(vmap_width, int) and vmap_width >= 1
+                                                 and members % vmap_width == 0):
+        raise ValueError(f"vmap_width={vmap_width!r}: must be a positive divisor of members ({members}), "
+                         f"None (all members in lockstep) or 'auto'")
     return EnsembleObjective(scene, tuple(fit), tuple(observables), n_steps,
-                             perturbed_positions(scene, members, amplitude, seed), checkpoint_every)
+                             perturbed_positions(scene, members, amplitude, seed), checkpoint_every, vmap_width)
 
 
 # --------------------------------------------------------------------------- identifiability

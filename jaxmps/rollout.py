@@ -163,6 +163,66 @@ def make_rollout(spec, search: NeighborSearch, n_steps: int, checkpoint_every: i
     return rollout
 
 
+def default_vmap_width(n_dev: int) -> int | None:
+    """Members stepped in lockstep by default: one per device on CPUs, the whole batch elsewhere (None).
+
+    On a CPU a vmapped batch multiplies the working set of the neighbour gathers (the particle
+    arrays and the ``[rows, k]`` index table of every member) past the caches, and the lockstep
+    CG runs to the slowest member: measured, a batch of 8-32 members is 0.7-0.9x a serial loop
+    (``benchmarks/sweep_throughput.py``). Members run one after another inside the same compiled
+    program (``lax.map`` over the plain rollout) keep the loop's speed without its dispatches.
+    """
+    return n_dev if jax.default_backend() == "cpu" else None
+
+
+def grouped_runner(run_group, width: int | None):
+    """``run(batch)`` over a batch ``[size, ...]``: ``lax.map`` over groups of ``width`` vmapped members.
+
+    ``run_group`` maps a ``[width, ...]`` batch (``width=None``: the whole batch at once).
+    Member ``i`` of the group ``g`` is batch member ``i * groups + g``, so a batch sharded in
+    contiguous blocks over the devices keeps each group's members spread over all of them.
+    """
+
+    def run(batch):
+        size = jax.tree.leaves(batch)[0].shape[0]
+        if width is None or width >= size:
+            return run_group(batch)
+        groups = size // width
+
+        def to_groups(x):
+            return jnp.swapaxes(x.reshape((width, groups) + x.shape[1:]), 0, 1)
+
+        def from_groups(x):
+            return jnp.swapaxes(x, 0, 1).reshape((size,) + x.shape[2:])
+
+        out = jax.lax.map(run_group, jax.tree.map(to_groups, batch))
+        return jax.tree.map(from_groups, out)
+
+    return run
+
+
+def make_batch_runner(make_member: Callable, width: int | None, axis_name: str = "batch") -> Callable:
+    """``run(batch [size, ...])`` → every member's outputs stacked ``[size, ...]`` (jit it).
+
+    ``make_member(axis)`` returns the function of one member's slice of the batch; it builds
+    its rollout with ``axis_name=axis``. Members run in groups of ``width`` stepped in lockstep
+    under ``vmap`` (``axis`` = ``axis_name``: one neighbour-rebuild decision per group), the
+    groups one after another (``lax.map``). A group of one runs the plain rollout
+    (``axis=None``), not a size-1 ``vmap``: on the CPU a neighbour gather with a batch dimension
+    of one is several times slower than the plain gather (a size-1 vmapped ensemble made a
+    forward-mode Jacobian 4x its value instead of 2.8x).
+    """
+    if width == 1:
+        member = make_member(None)
+
+        def group(batch):
+            out = member(jax.tree.map(lambda x: x[0], batch))
+            return jax.tree.map(lambda x: x[None], out)
+    else:
+        group = jax.vmap(make_member(axis_name), axis_name=axis_name)
+    return grouped_runner(group, width)
+
+
 @functools.lru_cache(maxsize=32)
 def _cached_search(spec, capacity_multiplier: float) -> NeighborSearch:
     # One search per (spec, head-room): its functions are static fields of every list it allocates,

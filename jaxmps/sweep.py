@@ -17,7 +17,7 @@ under ``vmap`` a member cannot leave the compiled loop early.
 
 On CPUs the members of a batch run one device-width group at a time inside the
 same compiled program (``lax.map`` over ``vmap``-ped groups, see
-:func:`default_vmap_width`): there a wide ``vmap`` is slower than a loop.
+:func:`jaxmps.rollout.default_vmap_width`): there a wide ``vmap`` is slower than a loop.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .params import Params
-from .rollout import make_rollout
+from .rollout import default_vmap_width, make_batch_runner, make_rollout
 from .scenes import build_scene
 from .step import NEIGHBOR_OVERFLOW
 
@@ -108,60 +108,14 @@ def _mesh():
     return Mesh(np.asarray(jax.devices()), ("batch",))
 
 
-def default_vmap_width(n_dev: int) -> int | None:
-    """Members stepped in lockstep by default: one per device on CPUs, the whole batch elsewhere (None).
-
-    On a CPU a vmapped batch multiplies the working set of the neighbour gathers (the particle
-    arrays and the ``[rows, k]`` index table of every member) past the caches, and the lockstep
-    CG runs to the slowest member: measured, a batch of 8-32 members is 0.7-0.9x a serial loop
-    (``benchmarks/sweep_throughput.py``). Members run one after another inside the same compiled
-    program (``lax.map`` over the plain rollout) keep the loop's speed without its dispatches.
-    """
-    return n_dev if jax.default_backend() == "cpu" else None
-
-
-def grouped_runner(run_group, width: int):
-    """``run(params)`` over a batch ``[size, ...]``: ``lax.map`` over groups of ``width`` vmapped members.
-
-    ``run_group`` maps a ``[width, ...]`` batch. Member ``i`` of the group ``g`` is batch member
-    ``i * groups + g``, so a batch sharded in contiguous blocks over the devices keeps each
-    group's members spread over all of them.
-    """
-
-    def run(params):
-        size = jax.tree.leaves(params)[0].shape[0]
-        if width >= size:
-            return run_group(params)
-        groups = size // width
-
-        def to_groups(x):
-            return jnp.swapaxes(x.reshape((width, groups) + x.shape[1:]), 0, 1)
-
-        def from_groups(x):
-            return jnp.swapaxes(x, 0, 1).reshape((size,) + x.shape[2:])
-
-        out = jax.lax.map(run_group, jax.tree.map(to_groups, params))
-        return jax.tree.map(from_groups, out)
-
-    return run
-
-
 def batch_runner(spec, search, n_steps: int, state, nbrs, width: int):
-    """``run(params [size, ...]) -> (final, flags)`` in groups of ``width`` lockstep members (jit it).
+    """``run(params [size, ...]) -> (final, flags)`` in groups of ``width`` lockstep members (jit it)."""
 
-    A group of one runs the plain rollout, not a size-1 ``vmap``: on the CPU a neighbour gather
-    with a batch dimension of one is several times slower than the plain gather.
-    """
-    if width == 1:
-        rollout = make_rollout(spec, search, n_steps)
+    def make_member(axis_name):
+        rollout = make_rollout(spec, search, n_steps, axis_name=axis_name)
+        return lambda p: rollout(state, nbrs, p)
 
-        def group(params):
-            out = rollout(state, nbrs, jax.tree.map(lambda x: x[0], params))
-            return jax.tree.map(lambda x: x[None], out)
-    else:
-        rollout = make_rollout(spec, search, n_steps, axis_name="batch")
-        group = jax.vmap(lambda p: rollout(state, nbrs, p), axis_name="batch")
-    return grouped_runner(group, width)
+    return make_batch_runner(make_member, width)
 
 
 def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size: int | None = None,

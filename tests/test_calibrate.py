@@ -114,6 +114,19 @@ def test_forward_and_reverse_mode_agree():
     np.testing.assert_allclose(grad, jac[0] * (mean[0] - target[0]) / scale[0] ** 2, rtol=1e-3, atol=1e-6)
 
 
+def test_members_in_lockstep_equal_members_one_after_another():
+    # the CPU default runs members under lax.map; vmap_width=None steps them in lockstep: same numbers
+    scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
+    theta = np.array([0.5, 1.0])
+    results = [make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, vmap_width=w).jacobian(theta)
+               for w in (1, None)]
+    (mean_1, jac_1, values_1), (mean_all, jac_all, values_all) = results
+    np.testing.assert_allclose(values_1, values_all, rtol=1e-5)
+    np.testing.assert_allclose(jac_1, jac_all, rtol=1e-3, atol=1e-6)
+    with pytest.raises(ValueError, match="vmap_width"):
+        make_objective(scene, ["mu"], ["runout_m"], 0.1, members=3, vmap_width=2)
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(targets={"repose_angle": 30.0}), "unknown observable"),
     (dict(targets={"repose_angle_deg": float("nan")}), "finite"),
