@@ -27,12 +27,13 @@ from jaxmps.rollout import make_rollout
 from common import write
 
 
-def run(scene_name, options, mus, frictions, members, t_end, stage="implicit"):
+def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", on_row=None):
+    """One row per (normal force, μ); ``on_row(rows)`` is called after each so a long run keeps its rows."""
     import jax
 
     rows = []
-    for friction in frictions:
-        for mu in mus:
+    for mu in mus:  # both normal forces per μ, so a partial run still compares them
+        for friction in frictions:
             scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, friction_stage=stage, **options)
             search = make_neighbor_search(scene.spec)
             nbrs = search.allocate(scene.state.position, extra_capacity=16)
@@ -57,6 +58,8 @@ def run(scene_name, options, mus, frictions, members, t_end, stage="implicit"):
                              force_balance_deg=balance, max_speed_final=max(speeds), runout_m=float(np.mean(runouts)),
                              flags=np.asarray(flags).tolist(), wall_s=wall))
             print(rows[-1], flush=True)
+            if on_row is not None:
+                on_row(rows)
     return rows
 
 
@@ -65,6 +68,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--members", type=int, default=3)
     ap.add_argument("--stage", default="implicit", help="friction_stage (implicit, pairwise, viscoplastic, ...)")
+    ap.add_argument("--frictions", default="stacking,pressure", help="comma-separated normal-force options")
     ap.add_argument("--mus", default="0.1,0.2,0.3,0.4,0.6,0.8", help="comma-separated friction coefficients")
     args = ap.parse_args()
     mus = [float(m) for m in args.mus.split(",")]
@@ -72,15 +76,22 @@ def main():
         name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
     else:
         name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
-    rows = run(name, options, mus, ["stacking", "pressure"], args.members, t_end, args.stage)
-    table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}", r["glover_deg"],
-              r["force_balance_deg"], r["max_speed_final"], r["runout_m"]] for r in rows]
-    write("repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage),
-          dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage, rows=rows),
-          ["normal force", "μ", "θ (deg, mean ± std)", "tan θ = μ (deg)", "force balance (deg)", "max speed end (m/s)",
-           "run-out (m)"], table,
-          notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
-                f"initial conditions per row.")
+    frictions = [f for f in args.frictions.split(",")]
+
+    def report(rows):
+        done = len(rows) == len(mus) * len(frictions)
+        table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}", r["glover_deg"],
+                  r["force_balance_deg"], r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
+        write("repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage),
+              dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage, rows=rows,
+                   complete=done),
+              ["normal force", "μ", "θ (deg, mean ± std)", "tan θ = μ (deg)", "force balance (deg)",
+               "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
+              notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
+                    f"initial conditions per row." + ("" if done else f" Incomplete: {len(rows)} of "
+                                                      f"{len(mus) * len(frictions)} rows so far."))
+
+    run(name, options, mus, frictions, args.members, t_end, args.stage, on_row=report)
 
 
 if __name__ == "__main__":
