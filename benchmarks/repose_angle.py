@@ -13,6 +13,7 @@ force balance of the stacking model, sin θ = μ C_w (2 C_x + 1) (docs/model.md)
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 
@@ -22,26 +23,36 @@ import jaxmps
 from jaxmps import observables as ob
 from jaxmps.calibrate import perturbed_positions
 from jaxmps.neighbors import make_neighbor_search
-from jaxmps.rollout import make_rollout
+from jaxmps.rollout import default_vmap_width, make_batch_runner, make_rollout
 
+import common
 from common import write
 
 
-def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", on_row=None):
-    """One row per (normal force, μ); ``on_row(rows)`` is called after each so a long run keeps its rows."""
+def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", on_row=None, done=()):
+    """One row per (normal force, μ); ``on_row(rows)`` is called after each so a long run keeps its rows.
+
+    ``done``: rows of an earlier run of the same configuration; they are kept and not re-run.
+    """
     import jax
 
-    rows = []
+    rows = list(done)
     for mu in mus:  # both normal forces per μ, so a partial run still compares them
         for friction in frictions:
+            if any(r["friction"] == friction and r["mu"] == mu for r in rows):
+                continue
             scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, friction_stage=stage, **options)
             search = make_neighbor_search(scene.spec)
             nbrs = search.allocate(scene.state.position, extra_capacity=16)
             n_steps = int(round(t_end / float(scene.params.dt)))
-            rollout = make_rollout(scene.spec, search, n_steps, axis_name="ensemble")
             positions = perturbed_positions(scene, members, 0.05, seed=0)
-            batched = jax.jit(jax.vmap(lambda p: rollout(scene.state.replace(position=p), nbrs, scene.params),
-                                       axis_name="ensemble"))
+
+            def make_member(axis_name, scene=scene, nbrs=nbrs, n_steps=n_steps):
+                rollout = make_rollout(scene.spec, search, n_steps, axis_name=axis_name)
+                return lambda p: rollout(scene.state.replace(position=p), nbrs, scene.params)
+
+            # the members one after another on the CPU (a vmapped batch is slower than a loop there)
+            batched = jax.jit(make_batch_runner(make_member, default_vmap_width(1) or members, "ensemble"))
             t0 = time.perf_counter()
             final, flags = batched(positions)
             final.position.block_until_ready()
@@ -69,6 +80,7 @@ def main():
     ap.add_argument("--members", type=int, default=3)
     ap.add_argument("--stage", default="implicit", help="friction_stage (implicit, pairwise, viscoplastic, ...)")
     ap.add_argument("--frictions", default="stacking,pressure", help="comma-separated normal-force options")
+    ap.add_argument("--resume", action="store_true", help="keep the rows of an earlier run of the same configuration")
     ap.add_argument("--mus", default="0.1,0.2,0.3,0.4,0.6,0.8", help="comma-separated friction coefficients")
     args = ap.parse_args()
     mus = [float(m) for m in args.mus.split(",")]
@@ -77,21 +89,28 @@ def main():
     else:
         name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
     frictions = [f for f in args.frictions.split(",")]
+    name_out = "repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage)
+    config = dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage)
+    done = []
+    if args.resume and (common.RESULTS / f"{name_out}.json").exists():
+        old = json.loads((common.RESULTS / f"{name_out}.json").read_text())
+        if all(old.get(k) == v for k, v in config.items()):
+            done = [r for r in old["rows"] if r["mu"] in mus and r["friction"] in frictions]
+            print(f"resuming: {len(done)} rows kept", flush=True)
 
     def report(rows):
         done = len(rows) == len(mus) * len(frictions)
+        rows = sorted(rows, key=lambda r: (frictions.index(r["friction"]), r["mu"]))
         table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}", r["glover_deg"],
                   r["force_balance_deg"], r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
-        write("repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage),
-              dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage, rows=rows,
-                   complete=done),
+        write(name_out, dict(config, rows=rows, complete=done),
               ["normal force", "μ", "θ (deg, mean ± std)", "tan θ = μ (deg)", "force balance (deg)",
                "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
               notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
                     f"initial conditions per row." + ("" if done else f" Incomplete: {len(rows)} of "
                                                       f"{len(mus) * len(frictions)} rows so far."))
 
-    run(name, options, mus, frictions, args.members, t_end, args.stage, on_row=report)
+    run(name, options, mus, frictions, args.members, t_end, args.stage, on_row=report, done=done)
 
 
 if __name__ == "__main__":
