@@ -34,10 +34,14 @@ def machine() -> dict:
                 commit=commit, date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
 
 
-def write(name: str, data: dict, table_header: list[str], table_rows: list[list], notes: str = "") -> Path:
-    """Writes ``results/NAME.json`` and ``results/NAME.md`` (a short markdown table)."""
+def write(name: str, data: dict, table_header: list[str], table_rows: list[list], notes: str = "",
+          machine_info: dict | None = None) -> Path:
+    """Writes ``results/NAME.json`` and ``results/NAME.md`` (a short markdown table).
+
+    ``machine_info``: the machine of an earlier run whose rows are re-tabulated (default: this one).
+    """
     RESULTS.mkdir(parents=True, exist_ok=True)
-    data = dict(data, machine=machine())
+    data = dict(data, machine=machine_info or machine())
     (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2, default=float))
     m = data["machine"]
     lines = [f"# {name}", "", f"Machine: {m['cpu']}, {m['cores']} cores, JAX {m['jax']} ({m['backend']}), "

@@ -80,6 +80,7 @@ def main():
     ap.add_argument("--members", type=int, default=3)
     ap.add_argument("--stage", default="implicit", help="friction_stage (implicit, pairwise, viscoplastic, ...)")
     ap.add_argument("--frictions", default="stacking,pressure", help="comma-separated normal-force options")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the table from the rows of an earlier run")
     ap.add_argument("--resume", action="store_true", help="keep the rows of an earlier run of the same configuration")
     ap.add_argument("--mus", default="0.1,0.2,0.3,0.4,0.6,0.8", help="comma-separated friction coefficients")
     args = ap.parse_args()
@@ -91,24 +92,33 @@ def main():
     frictions = [f for f in args.frictions.split(",")]
     name_out = "repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage)
     config = dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage)
-    done = []
-    if args.resume and (common.RESULTS / f"{name_out}.json").exists():
+    done, ran_on = [], None
+    if (args.resume or args.report_only) and (common.RESULTS / f"{name_out}.json").exists():
         old = json.loads((common.RESULTS / f"{name_out}.json").read_text())
         if all(old.get(k) == v for k, v in config.items()):
             done = [r for r in old["rows"] if r["mu"] in mus and r["friction"] in frictions]
+            ran_on = old.get("machine") if args.report_only else None
             print(f"resuming: {len(done)} rows kept", flush=True)
 
     def report(rows):
         done = len(rows) == len(mus) * len(frictions)
         rows = sorted(rows, key=lambda r: (frictions.index(r["friction"]), r["mu"]))
-        table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}", r["glover_deg"],
+        table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}",
+                  f"{int(np.sum(np.isfinite(r['angles'])))} of {len(r['angles'])}", r["glover_deg"],
                   r["force_balance_deg"], r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
         write(name_out, dict(config, rows=rows, complete=done),
-              ["normal force", "μ", "θ (deg, mean ± std)", "tan θ = μ (deg)", "force balance (deg)",
+              ["normal force", "μ", "θ (deg, mean ± std)", "members with a flank", "tan θ = μ (deg)",
+               "force balance (deg)",
                "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
               notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
-                    f"initial conditions per row." + ("" if done else f" Incomplete: {len(rows)} of "
-                                                      f"{len(mus) * len(frictions)} rows so far."))
+                    f"initial conditions per row. A member without a flank (no 3 surface bins between 20 % and "
+                    f"80 % of the crest height: a flat layer) has no angle; mean and spread are over the others."
+                    + ("" if done else f" Incomplete: {len(rows)} of {len(mus) * len(frictions)} rows so far."),
+              machine_info=ran_on)
+
+    if args.report_only:
+        report(done)
+        return
 
     run(name, options, mus, frictions, args.members, t_end, args.stage, on_row=report, done=done)
 
