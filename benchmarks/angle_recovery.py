@@ -2,6 +2,7 @@
 
     python benchmarks/angle_recovery.py             # about 11 min on 2 cores
     python benchmarks/angle_recovery.py --starts 0.7
+    python benchmarks/angle_recovery.py --l0 0.005  # the paper's spacing → results/angle_recovery_l0_5mm
 
 The measured angle is the ensemble-mean soft angle of the ``repose`` heap at μ = 0.35 (seed 11); each
 fit starts from another μ with the secant Jacobian (``jacobian="secant"``, a forward difference at the
@@ -32,20 +33,23 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--starts", default="0.15,0.7", help="comma-separated starting values of mu")
     ap.add_argument("--members", type=int, default=2)
+    ap.add_argument("--l0", type=float, default=HEAP["l0"], help="particle spacing (m); the paper's is 0.005")
     args = ap.parse_args()
+    heap = dict(HEAP, l0=args.l0)
+    name = "angle_recovery" if args.l0 == HEAP["l0"] else f"angle_recovery_l0_{args.l0 * 1000:g}mm"
     import jaxmps
     from jaxmps.calibrate import make_objective
 
     starts = [float(s) for s in args.starts.split(",")]
     t_end = 1.0
     t0 = time.perf_counter()
-    measured = float(make_objective(jaxmps.build_scene("repose", mu=MU_TRUE, **HEAP), ["mu"], ["repose_angle_deg"],
+    measured = float(make_objective(jaxmps.build_scene("repose", mu=MU_TRUE, **heap), ["mu"], ["repose_angle_deg"],
                                     t_end, members=args.members, seed=11).value(np.array([MU_TRUE]))[0][0])
     print(f"measured angle at mu = {MU_TRUE}: {measured:.3f} deg ({time.perf_counter() - t0:.0f} s)", flush=True)
     runs, rows = [], []
     for start in starts:
         fit = jaxmps.calibrate("repose", {"repose_angle_deg": measured}, fit=["mu"], t_end=t_end,
-                               members=args.members, mu=start, jacobian="secant", tol=0.1, **HEAP)
+                               members=args.members, mu=start, jacobian="secant", tol=0.1, **heap)
         mu = fit.parameters["mu"]
         path = [dict(mu=h["parameters"]["mu"], angle_deg=h["observables"]["repose_angle_deg"],
                      probed_to=(h.get("probe") or {}).get("mu")) for h in fit.history]
@@ -56,12 +60,12 @@ def main():
                                                                        if p["probed_to"] else "") for p in path)
         rows.append([start, f"{mu:.4f}", f"{100 * (mu - MU_TRUE) / MU_TRUE:+.1f} %", abs(mu - MU_TRUE) < 0.03 * MU_TRUE,
                      fit.converged, fit.iterations, fit.evaluations, f"{fit.wall_time_s:.0f}", steps])
-    notes = (f"Tall-column repose heap {HEAP}, {t_end:g} s, {args.members} members; measured angle {measured:.3f}° at "
+    notes = (f"Tall-column repose heap {heap}, {t_end:g} s, {args.members} members; measured angle {measured:.3f}° at "
              f"μ = {MU_TRUE} (seed 11); secant Jacobian, tolerance 0.1°. 'within 3 %' is the issue's criterion. "
              "Evaluations are ensemble values (each is members rollouts); wall time includes compilation. A fit "
              "that stops short of 0.1° stops at the 2-member ensemble's noise (the mean angle jumps ~0.3° between "
              "μ = 0.34478 and 0.34479).")
-    common.write("angle_recovery", dict(heap=HEAP, t_end=t_end, members=args.members, mu_true=MU_TRUE,
+    common.write(name, dict(heap=heap, t_end=t_end, members=args.members, mu_true=MU_TRUE,
                                         measured_angle_deg=measured, runs=runs),
                  ["start μ", "fitted μ", "error", "within 3 %", "angle within 0.1°", "iterations", "evaluations",
                   "wall s", "path: μ (angle)"], rows, notes)
