@@ -190,7 +190,6 @@ class EnsembleObjective:
         fns = [soft_observable(o, scene) for o in self.observables]
         base = scene.params
         fit = self.fit
-        n_members = int(self.positions.shape[0])
         width = default_vmap_width(1) if self.vmap_width == "auto" else self.vmap_width
 
         def ensemble(theta):
@@ -205,8 +204,7 @@ class EnsembleObjective:
                     return jnp.stack([f(state.position, state.velocity) for f in fns]), flags
                 return member
 
-            run = make_batch_runner(make_member, n_members if width is None else min(width, n_members), "ensemble")
-            values, flags = run(self.positions)
+            values, flags = make_batch_runner(make_member, width, "ensemble")(self.positions)
             mean = jnp.mean(values, axis=0)
             return mean, (mean, values, flags)
 

@@ -205,22 +205,29 @@ def make_batch_runner(make_member: Callable, width: int | None, axis_name: str =
     """``run(batch [size, ...])`` → every member's outputs stacked ``[size, ...]`` (jit it).
 
     ``make_member(axis)`` returns the function of one member's slice of the batch; it builds
-    its rollout with ``axis_name=axis``. Members run in groups of ``width`` stepped in lockstep
-    under ``vmap`` (``axis`` = ``axis_name``: one neighbour-rebuild decision per group), the
-    groups one after another (``lax.map``). A group of one runs the plain rollout
-    (``axis=None``), not a size-1 ``vmap``: on the CPU a neighbour gather with a batch dimension
-    of one is several times slower than the plain gather (a size-1 vmapped ensemble made a
-    forward-mode Jacobian 4x its value instead of 2.8x).
+    its rollout with ``axis_name=axis``. Members run in groups of ``width`` (``None``: the whole
+    batch) stepped in lockstep under ``vmap`` (``axis`` = ``axis_name``: one neighbour-rebuild
+    decision per group), the groups one after another (``lax.map``). A group of one (``width=1``,
+    or a batch of one) runs the plain rollout (``axis=None``), not a size-1 ``vmap``: on the CPU
+    a gather with a leading dimension of one is several times slower than the plain gather (a
+    size-1 vmapped ensemble made a forward-mode Jacobian 3.6x its value instead of 2.44x,
+    ``benchmarks/gradient_cost.py``).
     """
-    if width == 1:
-        member = make_member(None)
 
-        def group(batch):
-            out = member(jax.tree.map(lambda x: x[0], batch))
-            return jax.tree.map(lambda x: x[None], out)
-    else:
-        group = jax.vmap(make_member(axis_name), axis_name=axis_name)
-    return grouped_runner(group, width)
+    def run(batch):
+        size = jax.tree.leaves(batch)[0].shape[0]
+        group_width = size if width is None else min(width, size)
+        if group_width == 1:
+            member = make_member(None)
+
+            def group(members):
+                out = member(jax.tree.map(lambda x: x[0], members))
+                return jax.tree.map(lambda x: x[None], out)
+        else:
+            group = jax.vmap(make_member(axis_name), axis_name=axis_name)
+        return grouped_runner(group, group_width)(batch)
+
+    return run
 
 
 @functools.lru_cache(maxsize=32)
