@@ -52,7 +52,7 @@ def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", o
                 return lambda p: rollout(scene.state.replace(position=p), nbrs, scene.params)
 
             # the members one after another on the CPU (a vmapped batch is slower than a loop there)
-            batched = jax.jit(make_batch_runner(make_member, default_vmap_width(1) or members, "ensemble"))
+            batched = jax.jit(make_batch_runner(make_member, default_vmap_width(1), "ensemble"))
             t0 = time.perf_counter()
             final, flags = batched(positions)
             final.position.block_until_ready()
@@ -89,7 +89,7 @@ def main():
         name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
     else:
         name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
-    frictions = [f for f in args.frictions.split(",")]
+    frictions = args.frictions.split(",")
     name_out = "repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage)
     config = dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage)
     done, ran_on = [], None
@@ -101,19 +101,19 @@ def main():
             print(f"resuming: {len(done)} rows kept", flush=True)
 
     def report(rows):
-        done = len(rows) == len(mus) * len(frictions)
+        complete = len(rows) == len(mus) * len(frictions)
         rows = sorted(rows, key=lambda r: (frictions.index(r["friction"]), r["mu"]))
         table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}",
                   f"{int(np.sum(np.isfinite(r['angles'])))} of {len(r['angles'])}", r["glover_deg"],
                   r["force_balance_deg"], r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
-        write(name_out, dict(config, rows=rows, complete=done),
+        write(name_out, dict(config, rows=rows, complete=complete),
               ["normal force", "μ", "θ (deg, mean ± std)", "members with a flank", "tan θ = μ (deg)",
                "force balance (deg)",
                "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
               notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
                     f"initial conditions per row. A member without a flank (no 3 surface bins between 20 % and "
                     f"80 % of the crest height: a flat layer) has no angle; mean and spread are over the others."
-                    + ("" if done else f" Incomplete: {len(rows)} of {len(mus) * len(frictions)} rows so far."),
+                    + ("" if complete else f" Incomplete: {len(rows)} of {len(mus) * len(frictions)} rows so far."),
               machine_info=ran_on)
 
     if args.report_only:
