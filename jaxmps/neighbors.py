@@ -130,13 +130,15 @@ def pair_geometry(position: jax.Array, idx: jax.Array, far: float, n_rows: int |
     idx = idx[:rows]
     valid = idx < n
     safe_idx = jnp.where(valid, idx, 0)
-    disp = position.at[safe_idx].get(mode="promise_in_bounds") - position[:rows, None, :]
-    disp = jnp.where(valid[..., None], disp, 0.0)
-    sq = jnp.sum(disp * disp, axis=-1)
+    # One coordinate at a time on [rows, k] arrays: XLA:CPU vectorises these far better than
+    # [rows, k, dim] arrays with a trailing dimension of 2 or 3 (0.50 against 0.91 ms at 3k particles).
+    components = [jnp.where(valid, position[:, d].at[safe_idx].get(mode="promise_in_bounds")
+                            - position[:rows, d, None], 0.0) for d in range(position.shape[-1])]
+    sq = sum(c * c for c in components)
     # sqrt has an infinite derivative at 0: keep empty and coincident slots off it.
     positive = valid & (sq > 0)
     dist = jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), far)
-    return PairGeometry(idx=safe_idx, valid=valid, displacement=disp, distance=dist)
+    return PairGeometry(idx=safe_idx, valid=valid, displacement=jnp.stack(components, axis=-1), distance=dist)
 
 
 def own(values: jax.Array, geometry: PairGeometry) -> jax.Array:

@@ -44,9 +44,11 @@ def laplacian(values: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float
         n0, lam: lattice number density and λ (m²) of the Laplacian radius.
     """
     dim = geometry.displacement.shape[-1]
-    diff = gather(values, geometry) - own(values, geometry)[:, None]
-    wb = w if values.ndim == 1 else w[..., None]
-    return (2.0 * dim / (lam * n0)) * jnp.sum(diff * wb, axis=1)
+    scale = 2.0 * dim / (lam * n0)
+    if values.ndim == 1:
+        return scale * jnp.sum((gather(values, geometry) - own(values, geometry)[:, None]) * w, axis=1)
+    # one component at a time on [n, k] arrays (faster on the CPU than a trailing dimension of 2-3)
+    return jnp.stack([laplacian(values[:, c], geometry, w, n0, lam) for c in range(values.shape[-1])], axis=-1)
 
 
 def _inverse_square(geometry: PairGeometry, w: jax.Array) -> jax.Array:
@@ -85,12 +87,24 @@ def gradient_correction_matrix(geometry: PairGeometry, w: jax.Array, n0: float, 
     """
     dim = geometry.displacement.shape[-1]
     coef = (dim / n0) * _inverse_square(geometry, w)
-    moment = jnp.einsum("nk,nkd,nke->nde", coef, geometry.displacement, geometry.displacement)
-    det = jnp.linalg.det(moment)
+    x = [geometry.displacement[..., d] for d in range(dim)]
+    # the symmetric moment matrix entry by entry, then its inverse in closed form (adjugate over
+    # determinant): batched LAPACK calls on [n, 2, 2] cost twice as much on the CPU
+    m = {(a, b): jnp.sum(coef * x[a] * x[b], axis=1) for a in range(dim) for b in range(a, dim)}
+    entry = lambda a, b: m[(min(a, b), max(a, b))]  # noqa: E731
+    if dim == 2:
+        det = entry(0, 0) * entry(1, 1) - entry(0, 1) ** 2
+        adjugate = [[entry(1, 1), -entry(0, 1)], [-entry(0, 1), entry(0, 0)]]
+    else:
+        cofactor = lambda a, b: (entry((a + 1) % 3, (b + 1) % 3) * entry((a + 2) % 3, (b + 2) % 3)  # noqa: E731
+                                 - entry((a + 1) % 3, (b + 2) % 3) * entry((a + 2) % 3, (b + 1) % 3))
+        det = sum(entry(0, b) * cofactor(0, b) for b in range(3))
+        adjugate = [[cofactor(b, a) for b in range(3)] for a in range(3)]
     ok = det > min_det
-    eye = jnp.eye(dim, dtype=moment.dtype)
-    safe = jnp.where(ok[:, None, None], moment, eye)
-    return jnp.where(ok[:, None, None], jnp.linalg.inv(safe), eye)
+    inv_det = 1.0 / jnp.where(ok, det, 1.0)
+    rows_out = [jnp.stack([jnp.where(ok, adjugate[a][b] * inv_det, float(a == b)) for b in range(dim)], axis=-1)
+                for a in range(dim)]
+    return jnp.stack(rows_out, axis=-2)
 
 
 def symmetric_gradient(values, geometry: PairGeometry, w, n0: float, reference) -> jax.Array:
@@ -109,8 +123,9 @@ def symmetric_gradient(values, geometry: PairGeometry, w, n0: float, reference) 
 def divergence(vectors: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float) -> jax.Array:
     """``<∇·u>_i = d/n0 Σ_j (u_j - u_i)·r_ij w_ij / |r_ij|²`` → ``[n]``."""
     dim = geometry.displacement.shape[-1]
-    du = gather(vectors, geometry) - own(vectors, geometry)[:, None, :]
-    proj = jnp.sum(du * geometry.displacement, axis=-1)
+    rows = geometry.idx.shape[0]
+    proj = sum((gather(vectors[:, d], geometry) - vectors[:rows, d, None]) * geometry.displacement[..., d]
+               for d in range(dim))
     return (dim / n0) * jnp.sum(proj * _inverse_square(geometry, w), axis=1)
 
 

@@ -59,3 +59,43 @@ def test_neighborhood_min_and_repulsive_gradient():
         assert pmin[i] == pytest.approx(expected)
     # With the minimum subtracted, every pair term pushes i away from j.
     assert np.all(pmin <= np.asarray(p))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_corrected_gradient_is_exact_for_linear_fields_everywhere(dim):
+    """The corrective matrix (closed-form inverse) equals numpy's inverse of the moment matrix, and
+    makes the gradient of a linear field exact on a jittered cloud, faces and edges of the block
+    included (its corners fall below the determinant floor and keep the identity)."""
+    from jaxmps.operators import gradient_correction_matrix
+
+    spec, pos, _, _ = _lattice(dim, cells=8)
+    rng = np.random.default_rng(dim)
+    jittered = jnp.asarray(pos + rng.uniform(-0.15, 0.15, pos.shape) * spec.l0, jnp.float32)
+    nbrs = make_neighbor_search(spec).allocate(jittered)
+    geom = pair_geometry(jittered, nbrs.idx, far=1.0)
+    w = pair_weights(geom, spec.re_gradient * spec.l0)
+    correction = np.asarray(gradient_correction_matrix(geom, w, spec.n0_gradient))
+    disp, ww, dist = (np.asarray(a, np.float64) for a in (geom.displacement, w, geom.distance))
+    coef = np.where(ww > 0, ww / np.maximum(dist, 1e-30) ** 2, 0.0) * dim / spec.n0_gradient
+    moment = np.einsum("nk,nkd,nke->nde", coef, disp, disp)
+    ok = np.linalg.det(moment) > 0.2  # below, the identity (corners of the block, next test)
+    assert ok.mean() > 0.8
+    np.testing.assert_allclose(correction[ok], np.linalg.inv(moment[ok]), rtol=2e-3, atol=2e-3)
+    np.testing.assert_array_equal(correction[~ok], np.broadcast_to(np.eye(dim), correction[~ok].shape))
+    a = np.arange(1, dim + 1, dtype=float)
+    phi = jnp.asarray(np.asarray(jittered) @ a - 1.0, jnp.float32)
+    g = np.einsum("nde,ne->nd", correction, np.asarray(gradient(phi, geom, w, spec.n0_gradient)))[ok]
+    np.testing.assert_allclose(g, np.broadcast_to(a, g.shape), rtol=2e-3, atol=2e-3 * dim)
+
+
+def test_correction_matrix_is_the_identity_where_the_moment_matrix_is_singular():
+    """An isolated pair (a one-dimensional neighbourhood) gets the identity, never inf or NaN."""
+    from jaxmps.operators import gradient_correction_matrix
+
+    l0 = 0.01
+    spec = SolverSpec(dim=2, l0=l0, domain_lo=(-l0, -l0), domain_hi=(0.2, 0.2))
+    pos = jnp.asarray([[0.05, 0.05], [0.05 + l0, 0.05], [0.15, 0.15]], jnp.float32)
+    nbrs = make_neighbor_search(spec).allocate(pos)
+    geom = pair_geometry(pos, nbrs.idx, far=1.0)
+    c = np.asarray(gradient_correction_matrix(geom, pair_weights(geom, spec.re_gradient * l0), spec.n0_gradient))
+    np.testing.assert_array_equal(c, np.broadcast_to(np.eye(2), c.shape))

@@ -26,13 +26,15 @@ def collide(velocity, moving, geometry: PairGeometry, distance_limit, restitutio
     """
     note_traced("collision")
     close = geometry.valid & (geometry.distance < distance_limit)
-    normal = geometry.displacement / geometry.distance[..., None]  # i -> j
-    u_j = gather(velocity, geometry)
+    dim = velocity.shape[-1]
+    # one coordinate at a time on [rows, k] arrays (faster on the CPU than a trailing dim of 2-3)
+    normal = [geometry.displacement[..., d] / geometry.distance for d in range(dim)]  # i -> j
     u_i = own(velocity, geometry)
-    approach = jnp.sum((u_i[:, None, :] - u_j) * normal, axis=-1)  # > 0: closing in
+    approach = sum((u_i[:, d, None] - gather(velocity[:, d], geometry)) * normal[d]
+                   for d in range(dim))  # > 0: closing in
     moving_j = gather(moving, geometry)
     # Equal masses share the impulse; a fixed partner takes none of it.
     share = jnp.where(moving_j, 0.5, 1.0) * (1.0 + restitution)
     impulse = jnp.where(close & (approach > 0), share * approach, 0.0)
-    dv = -jnp.einsum("nk,nkd->nd", impulse, normal)
+    dv = -jnp.stack([jnp.sum(impulse * normal[d], axis=1) for d in range(dim)], axis=-1)
     return jnp.where(own(moving, geometry)[:, None], u_i + dv, u_i)

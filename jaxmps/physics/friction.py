@@ -222,7 +222,9 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
 
     def sweep(_, delta):
         full = velocity + jnp.concatenate([delta, jnp.zeros((n - rows,) + delta.shape[1:], delta.dtype)])
-        mean = jnp.sum(gather(full, geometry) * w_laplacian[..., None], axis=1) * inv_wsum[:, None]
+        # one component at a time on [rows, k] arrays (faster on the CPU than a trailing dimension of 2-3)
+        mean = jnp.stack([jnp.sum(gather(full[:, d], geometry) * w_laplacian, axis=1) for d in range(full.shape[-1])],
+                         axis=-1) * inv_wsum[:, None]
         return _clip_to_ball(delta + relaxation * (mean - u_rows - delta), radius)
 
     return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros_like(u_rows))
