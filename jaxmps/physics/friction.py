@@ -293,32 +293,42 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
     s_all = jnp.concatenate([s_own, jnp.zeros((n - rows,), s_own.dtype)])
     s_j = gather(s_all, geometry)
     step_weight = relaxation * w_contact / jnp.where(s_own[:, None] + s_j > 0, s_own[:, None] + s_j, 1.0)
-    unit = geometry.displacement / jnp.where(geometry.distance > 0, geometry.distance, 1.0)[..., None]
+    # Pair vectors are kept one coordinate at a time, as tuples of [rows, k] arrays: XLA:CPU
+    # vectorises these far better than [rows, k, dim] arrays with a trailing dimension of 2 or 3.
+    dim = velocity.shape[-1]
+    safe_distance = jnp.where(geometry.distance > 0, geometry.distance, 1.0)
+    unit = tuple(geometry.displacement[..., d] / safe_distance for d in range(dim))
     moves_j = ~gather(static, geometry)
     u_rows = own(velocity, geometry)
     radius = jnp.where(w_contact > 0, capacity, 0.0)
-
-    def tangential(vec):
-        return vec - jnp.sum(vec * unit, axis=-1, keepdims=True) * unit
+    padding = jnp.zeros((n - rows,), velocity.dtype)
 
     def projected_step(impulse):
-        delta = jnp.sum(impulse, axis=1)
-        full = velocity + jnp.concatenate([delta, jnp.zeros((n - rows,) + delta.shape[1:], delta.dtype)])
-        v_j = jnp.where(moves_j[..., None], gather(full, geometry), 0.0)
-        slip = tangential((u_rows + delta)[:, None, :] - v_j)
-        return _clip_to_ball(impulse - step_weight[..., None] * slip, radius)
+        slip = []
+        for d in range(dim):
+            delta = jnp.sum(impulse[d], axis=1)
+            v_j = jnp.where(moves_j, gather(velocity[:, d] + jnp.concatenate([delta, padding]), geometry), 0.0)
+            slip.append((u_rows[:, d] + delta)[:, None] - v_j)
+        normal_part = sum(slip[d] * unit[d] for d in range(dim))
+        trial = tuple(impulse[d] - step_weight * (slip[d] - normal_part * unit[d]) for d in range(dim))
+        # projection onto the ball |λ_ij| <= capacity_ij (as _clip_to_ball)
+        norm = jnp.sqrt(sum(t * t for t in trial) + 1e-30)
+        scale = jnp.where(radius > 0, radius / jnp.maximum(norm, radius), 0.0)
+        return tuple(t * scale for t in trial)
 
     def sweep(k, carry):
         # Nesterov-accelerated projected gradient (the Jacobi step is a diagonally scaled gradient step of
         # the pairs' dual quadratic program under ball constraints)
         impulse, previous = carry
         beta = (k - 1.0) / (k + 2.0) if accelerated else 0.0
-        extrapolated = impulse + jnp.maximum(beta, 0.0) * (impulse - previous)
+        beta = jnp.maximum(beta, 0.0)
+        extrapolated = tuple(a + beta * (a - b) for a, b in zip(impulse, previous))
         return projected_step(extrapolated), impulse
 
-    zero = jnp.zeros(geometry.displacement.shape, velocity.dtype)
+    zero = tuple(jnp.zeros(geometry.distance.shape, velocity.dtype) for _ in range(dim))
     impulse, _ = jax.lax.fori_loop(0, sweeps, sweep, (zero, zero))
-    return jnp.where(own(solid, geometry)[:, None], jnp.sum(impulse, axis=1), 0.0)
+    total = jnp.stack([jnp.sum(impulse[d], axis=1) for d in range(dim)], axis=-1)
+    return jnp.where(own(solid, geometry)[:, None], total, 0.0)
 
 
 def strain_rate(velocity, geometry: PairGeometry, w_gradient, n0_gradient) -> jax.Array:
@@ -390,9 +400,13 @@ def viscoplastic_friction(velocity, solid, moving_j, geometry: PairGeometry, w_l
     given = jnp.where((~solid_j & moving_j)[..., None], gather(velocity, geometry), 0.0)
     rhs = jnp.where(is_solid[:, None], u_rows + jnp.einsum("nk,nkd->nd", coupling, given), 0.0)
 
+    padding = jnp.zeros((n - rows,), velocity.dtype)
+
     def operator(v):
-        full = jnp.concatenate([v, jnp.zeros((n - rows, dim), v.dtype)])
-        return diagonal[:, None] * v - jnp.einsum("nk,nkd->nd", off, gather(full, geometry))
+        # one component at a time on [rows, k] arrays (faster on the CPU than a trailing dimension of 2-3)
+        coupled = jnp.stack([jnp.sum(off * gather(jnp.concatenate([v[:, d], padding]), geometry), axis=1)
+                             for d in range(dim)], axis=-1)
+        return diagonal[:, None] * v - coupled
 
     def preconditioner(r):
         return r / diagonal[:, None]
