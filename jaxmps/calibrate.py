@@ -261,8 +261,14 @@ class EnsembleObjective:
 
 def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str], t_end: float, *, members: int = 4,
                    amplitude: float = 0.05, seed: int = 0, checkpoint_every: int | None = None,
-                   vmap_width: int | None | str = "auto") -> EnsembleObjective:
-    """Builds the :class:`EnsembleObjective` of ``scene`` after ``t_end`` seconds."""
+                   vmap_width: int | None | str = "auto", tangent_tol: float | None = 1e-3) -> EnsembleObjective:
+    """Builds the :class:`EnsembleObjective` of ``scene`` after ``t_end`` seconds.
+
+    ``tangent_tol`` is the relative residual of the pressure equation's derivative solves
+    (``SolverSpec.cg_tangent_tol``; ``None`` keeps the scene's). At 1e-3 rather than the pressure's
+    1e-5 a forward Jacobian of 2 parameters is 15-20 % cheaper, and on the paper's solid dam break it
+    moves by 1e-4 of itself (``benchmarks/gradient_cost.py``).
+    """
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} s: must be a positive finite time")
     if members < 1:
@@ -273,6 +279,11 @@ def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str],
     for name in fit:
         _check_in_bounds(name, float(getattr(scene.params, name)))
     n_steps = max(1, int(round(t_end / float(scene.params.dt))))
+    if tangent_tol is not None:
+        if not 0.0 < tangent_tol < 1.0:
+            raise ValueError(f"tangent_tol={tangent_tol!r}: the relative tolerance must lie in (0, 1), or None "
+                             "for the scene's own")
+        scene = dataclasses.replace(scene, spec=scene.spec.replace(cg_tangent_tol=tangent_tol))
     if vmap_width not in ("auto", None) and not (isinstance(vmap_width, int) and vmap_width >= 1
                                                  and members % vmap_width == 0):
         raise ValueError(f"vmap_width={vmap_width!r}: must be a positive divisor of members ({members}), "

@@ -252,8 +252,10 @@ def _solve_jvp(spec, tol, max_iter, primals, tangents):
     rhs = b_dot - a_dot_x
     precondition = preconditioner(spec, system)
 
+    tangent_tol = tol if spec.cg_tangent_tol is None else spec.cg_tangent_tol
+
     def tangent_solve(matvec, r):
-        atol = tol * jnp.linalg.norm(r)
+        atol = tangent_tol * jnp.linalg.norm(r)
         return _pcg(matvec, r, jnp.zeros_like(r), precondition, atol, max_iter)[0]
 
     x_dot = jax.lax.custom_linear_solve(functools.partial(apply, system), rhs, tangent_solve, symmetric=True)

@@ -71,6 +71,10 @@ class SolverSpec:
             pressure equation; keeps the operator positive definite.
         cg_tol: relative residual at which conjugate gradients stops.
         cg_max_iter: iteration cap of conjugate gradients.
+        cg_tangent_tol: relative residual of the derivative solves of the pressure equation (the
+            tangent solve of forward mode, the adjoint solve of reverse mode); ``None`` uses
+            ``cg_tol``. Derivatives need less than the pressure itself: the calibration objective
+            (:func:`jaxmps.calibrate.make_objective`) sets 1e-3.
         cg_preconditioner: ``"multigrid"``: Jacobi plus a coarse correction by aggregation
             multigrid on a regular grid of ``4 l0`` cells over the domain box
             (:mod:`jaxmps.multigrid`), built anew each step; CG iterations stay nearly flat
@@ -144,6 +148,7 @@ class SolverSpec:
     compressibility: float = 0.45e-9
     cg_tol: float = 1e-5
     cg_max_iter: int = 400
+    cg_tangent_tol: float | None = None
     cg_preconditioner: str = "auto"
     collision_ratio: float = 0.7
     restitution: float = 0.2
@@ -210,6 +215,8 @@ class SolverSpec:
             fail("compressibility", self.compressibility, "must be >= 0 (1/Pa)")
         if not 0.0 < self.cg_tol < 1.0:
             fail("cg_tol", self.cg_tol, "the relative CG tolerance must lie in (0, 1)")
+        if self.cg_tangent_tol is not None and not 0.0 < self.cg_tangent_tol < 1.0:
+            fail("cg_tangent_tol", self.cg_tangent_tol, "the relative tolerance must lie in (0, 1), or None for cg_tol")
         if self.cg_preconditioner not in CG_PRECONDITIONERS:
             fail("cg_preconditioner", self.cg_preconditioner, f"choose one of {CG_PRECONDITIONERS}")
         if self.cg_max_iter < 1:
