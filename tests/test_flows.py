@@ -27,48 +27,77 @@ def test_small_3d_dam_break_keeps_every_particle_in_the_tank():
     assert obs.surge_front(result.frames["position"][-1], kind, scene.spec.l0) > 0.6 * W
 
 
+STILL_WATER_DT_SCALES = (1.0, 1.0 + 1e-5, 1.0 - 1e-5)
+
+
 @pytest.fixture(scope="module")
 def still_water():
-    """Still water, 20 x 20 particles at l0 = 1 cm, 5 s after a 1 s settling period."""
-    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2)
-    kind = np.asarray(scene.state.kind)
-    H, g, rho = 0.2, 9.81, float(scene.params.rho)
-    result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
-    settled = result.times >= 1.0
-    assert settled.sum() >= 100  # at least 5 s of frames after settling
-    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
-                                scene.spec.l0, H, rho, g)
-    speed = np.linalg.norm(result.frames["velocity"][settled][:, kind == jaxmps.FLUID], axis=-1)
-    pos = result.frames["position"][settled][:, kind == jaxmps.FLUID]
-    return dict(ratio=ratio, speed=speed, position=pos, sqrt_gH=np.sqrt(g * H))
+    """Still water, 20 x 20 particles at l0 = 1 cm, 5 s after a 1 s settling period, three runs.
+
+    The runs differ only by dt x (1, 1 + 1e-5, 1 - 1e-5): the column's statistics over 5 s are
+    chaotic, and runs that differ by round-off give a bottom-pressure std over time of 0.5 % or 3-8 %
+    and a mean of 0.90-1.06 (measured on two versions of the code that differ only in round-off, six
+    runs). One trajectory would pass or fail a target by luck; the targets are checked on every run.
+    """
+    import dataclasses
+
+    base = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2)
+    kind = np.asarray(base.state.kind)
+    H, g, rho = 0.2, 9.81, float(base.params.rho)
+    runs = []
+    for scale in STILL_WATER_DT_SCALES:
+        scene = dataclasses.replace(base, params=base.params.replace(dt=base.params.dt * scale))
+        result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
+        settled = result.times >= 1.0
+        assert settled.sum() >= 100  # at least 5 s of frames after settling
+        ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
+                                    base.spec.l0, H, rho, g)
+        speed = np.linalg.norm(result.frames["velocity"][settled][:, kind == jaxmps.FLUID], axis=-1)
+        pos = result.frames["position"][settled][:, kind == jaxmps.FLUID]
+        runs.append(dict(ratio=ratio, speed=speed, position=pos))
+    return dict(runs=runs, sqrt_gH=np.sqrt(g * H))
 
 
+def test_still_water_stays_near_hydrostatic(still_water):
+    """A guard against breakage, not the issue's targets (those are the strict xfails below): in every run
+    the bottom pressure stays within 15 % of rho g (H - y) on average and its std over time below 10 %
+    (the C++ MPS-Basic peer fluctuates by 6.3 %), and the RMS spurious speed below 2 % of sqrt(gH)."""
+    for run in still_water["runs"]:
+        ratio, speed = run["ratio"], run["speed"]
+        assert abs(ratio.mean() - 1.0) < 0.15 and ratio.std() < 0.10, (ratio.mean(), ratio.std())
+        assert np.sqrt(np.mean(speed**2)) < 0.02 * still_water["sqrt_gH"]
+
+
+@pytest.mark.xfail(strict=True, reason="bottom pressure std over time 0.5 % in some runs, 3.3-6.3 % in others that "
+                                       "differ by dt x (1 +- 1e-5) (target < 2 % in every run): the statistics of "
+                                       "the 400-particle column are chaotic; see benchmarks/README.md")
 def test_still_water_bottom_pressure_is_steady(still_water):
-    ratio = still_water["ratio"]
-    assert ratio.std() < 0.02, f"bottom pressure std over time {ratio.std():.4f} rho g (H - y)"
+    stds = [run["ratio"].std() for run in still_water["runs"]]
+    assert max(stds) < 0.02, f"bottom pressure std over time {np.round(stds, 4)} rho g (H - y)"
 
 
 def test_still_water_keeps_every_particle_in_the_tank(still_water):
-    pos = still_water["position"]
     half = 0.005  # half a spacing: the centre line of the first wall layer
-    assert pos[..., 0].min() > -half and pos[..., 0].max() < 0.2 + half and pos[..., 1].min() > -half
+    for run in still_water["runs"]:
+        pos = run["position"]
+        assert pos[..., 0].min() > -half and pos[..., 0].max() < 0.2 + half and pos[..., 1].min() > -half
 
 
-@pytest.mark.xfail(strict=True, reason="measured mean bottom pressure 1.056 rho g (H - y) at l0 = 1 cm (target within "
-                                       "3 %): the default virtual surface puts P = 0 1.2 spacings above the top row; "
-                                       "virtual_pressure='ghost' passes (next test) but doubles the spurious speed; "
-                                       "see docs/model.md")
+@pytest.mark.xfail(strict=True, reason="mean bottom pressure 0.90-1.06 rho g (H - y) over the runs at l0 = 1 cm "
+                                       "(target within 3 % in every run): the default virtual surface puts P = 0 "
+                                       "1.2 spacings above the top row (+5.6 % in a steady run), and the chaotic "
+                                       "runs dip below; see docs/model.md")
 def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
-    ratio = still_water["ratio"]
-    assert abs(ratio.mean() - 1.0) < 0.03, f"mean bottom pressure {ratio.mean():.4f} rho g (H - y)"
+    means = [run["ratio"].mean() for run in still_water["runs"]]
+    assert max(abs(m - 1.0) for m in means) < 0.03, f"mean bottom pressure {np.round(means, 4)} rho g (H - y)"
 
 
-@pytest.mark.xfail(strict=True, reason="measured max spurious speed 0.088 m/s = 6 % of sqrt(gH) at l0 = 1 cm (target "
-                                       "1 %): the square-lattice shear mode of the min-pressure gradient; see "
+@pytest.mark.xfail(strict=True, reason="measured max spurious speed 6-13 % of sqrt(gH) at l0 = 1 cm (target 1 %): "
+                                       "the square-lattice shear mode of the min-pressure gradient; see "
                                        "benchmarks/README.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):
-    speed = still_water["speed"]
-    assert speed.max() < 0.01 * still_water["sqrt_gH"], f"max spurious speed {speed.max():.4f} m/s"
+    top = max(run["speed"].max() for run in still_water["runs"])
+    assert top < 0.01 * still_water["sqrt_gH"], f"max spurious speed {top:.4f} m/s"
 
 
 def test_still_water_with_ghost_virtual_pressure_has_hydrostatic_bottom_pressure():
