@@ -155,6 +155,16 @@ def gather(values: jax.Array, geometry: PairGeometry) -> jax.Array:
     return values.at[geometry.idx].get(mode="promise_in_bounds")
 
 
+def weighted_neighbor_sum(vectors: jax.Array, geometry: PairGeometry, w: jax.Array) -> jax.Array:
+    """``Σ_j w_ij v_j`` for ``[n, dim]`` vectors → ``[rows, dim]``.
+
+    One component at a time on ``[rows, k]`` arrays: XLA:CPU vectorises these far better than a
+    ``[rows, k, dim]`` gather with a trailing dimension of 2 or 3.
+    """
+    return jnp.stack([jnp.sum(w * gather(vectors[:, d], geometry), axis=1) for d in range(vectors.shape[-1])],
+                     axis=-1)
+
+
 def brute_force_pairs(position, cutoff):
     """Set of ``(i, j)`` with ``0 < |r_i - r_j| < cutoff`` by all-pairs search (host numpy; tests)."""
     import numpy as np

@@ -95,3 +95,25 @@ def test_free_surface_needs_both_tests():
     n_star = jnp.asarray([0.9 * n0, 0.9 * n0, n0])
     count = jnp.asarray([6, count0, 6])
     np.testing.assert_array_equal(np.asarray(P.free_surface(n_star, count, spec)), [True, False, False])
+
+
+def test_tangent_tolerance_changes_only_the_derivative_solve(x64):
+    """``cg_tangent_tol`` loosens the derivative solve alone: the primal solution is the same bit for bit,
+    the tangent differs, and stays close to the tight one; an out-of-range value is refused."""
+    import dataclasses
+
+    spec, geom, w, unknown, system = _system(jnp.float64, n_side=12, preconditioner="jacobi")
+    b = jnp.where(unknown, 1.0, 0.0)
+
+    def solution(spec_used, scale):
+        s = P.PressureSystem(idx=system.idx, off=system.off * scale, diagonal=system.diagonal * scale,
+                             multigrid=None)
+        return P.solve(spec_used, 1e-12, 500, s, b, jnp.zeros_like(b))[0]
+
+    tight = jax.jvp(lambda a: solution(spec, a), (1.3,), (1.0,))
+    loose = jax.jvp(lambda a: solution(dataclasses.replace(spec, cg_tangent_tol=1e-2), a), (1.3,), (1.0,))
+    np.testing.assert_array_equal(np.asarray(tight[0]), np.asarray(loose[0]))
+    difference = np.linalg.norm(np.asarray(tight[1] - loose[1])) / np.linalg.norm(np.asarray(tight[1]))
+    assert 1e-9 < difference < 0.05, difference
+    with pytest.raises(ValueError, match="cg_tangent_tol"):
+        dataclasses.replace(spec, cg_tangent_tol=1.5)

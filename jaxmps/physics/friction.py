@@ -49,7 +49,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..neighbors import PairGeometry, gather, own
+from ..neighbors import PairGeometry, gather, own, weighted_neighbor_sum
 from ..operators import _inverse_square, laplacian
 from . import note_traced
 
@@ -222,9 +222,7 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
 
     def sweep(_, delta):
         full = velocity + jnp.concatenate([delta, jnp.zeros((n - rows,) + delta.shape[1:], delta.dtype)])
-        # one component at a time on [rows, k] arrays (faster on the CPU than a trailing dimension of 2-3)
-        mean = jnp.stack([jnp.sum(gather(full[:, d], geometry) * w_laplacian, axis=1) for d in range(full.shape[-1])],
-                         axis=-1) * inv_wsum[:, None]
+        mean = weighted_neighbor_sum(full, geometry, w_laplacian) * inv_wsum[:, None]
         return _clip_to_ball(delta + relaxation * (mean - u_rows - delta), radius)
 
     return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros_like(u_rows))
@@ -400,13 +398,9 @@ def viscoplastic_friction(velocity, solid, moving_j, geometry: PairGeometry, w_l
     given = jnp.where((~solid_j & moving_j)[..., None], gather(velocity, geometry), 0.0)
     rhs = jnp.where(is_solid[:, None], u_rows + jnp.einsum("nk,nkd->nd", coupling, given), 0.0)
 
-    padding = jnp.zeros((n - rows,), velocity.dtype)
-
     def operator(v):
-        # one component at a time on [rows, k] arrays (faster on the CPU than a trailing dimension of 2-3)
-        coupled = jnp.stack([jnp.sum(off * gather(jnp.concatenate([v[:, d], padding]), geometry), axis=1)
-                             for d in range(dim)], axis=-1)
-        return diagonal[:, None] * v - coupled
+        full = jnp.concatenate([v, jnp.zeros((n - rows, dim), v.dtype)])
+        return diagonal[:, None] * v - weighted_neighbor_sum(full, geometry, off)
 
     def preconditioner(r):
         return r / diagonal[:, None]
