@@ -16,6 +16,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax_md import partition, space
 
 from .spec import SolverSpec
@@ -43,12 +44,78 @@ def _box_coordinates(position, lo, size):
     return jnp.clip(shifted, 0.0, size * (1.0 - 1e-6))
 
 
-def make_neighbor_search(spec: SolverSpec, capacity_multiplier: float = 1.3) -> NeighborSearch:
+def _prefix_count(mask: jax.Array) -> jax.Array:
+    """``[n, m]`` inclusive running count of ``mask`` along its rows (Hillis–Steele doubling).
+
+    In the narrowest integer that holds ``m``: XLA:CPU's own ``cumsum`` costs 2.1 ms on the
+    ``[3032, 180]`` candidate table of the paper's dam break, this doubling 0.6-0.8 ms.
+    """
+    m = mask.shape[1]
+    count = mask.astype(jnp.uint8 if m < 2**8 else jnp.int16 if m < 2**15 else jnp.int32)
+    column = jnp.arange(m)
+
+    def double(step, count):
+        shift = 2**step
+        return count + jnp.where(column >= shift, jnp.roll(count, shift, axis=1), 0)
+
+    # A loop, not unrolled: XLA:CPU fuses unrolled doubling steps into each other and recomputes the
+    # earlier steps (and the mask's gathers) inside every later one (7.3 instead of 0.6 ms).
+    return jax.lax.fori_loop(0, max(1, (m - 1).bit_length()), double, count)
+
+
+def _rebuild_dense(position: jax.Array, nbrs, cutoff_sq: float):
+    """jax-md's dense rebuild from its cell list, its pair arithmetic written one coordinate at a time.
+
+    The same list jax-md's ``update`` builds (same candidates from the 3^d cells around each
+    particle's cell, same order, same overflow bits; tested equal), in 2.9 ms instead of
+    9.5 ms for the paper's dam break (3,032 particles, 180 candidates a particle): jax-md
+    gathers ``[n, m, dim]`` candidate positions twice and runs XLA's ``cumsum``, both of which
+    XLA:CPU handles poorly (see :func:`pair_geometry`, :func:`_prefix_count`). jax-md still
+    sizes the list and its cell list (``allocate``) and bins the particles into cells.
+
+    Args:
+        position: ``[n, dim]`` box coordinates.
+        nbrs: a dense jax-md ``NeighborList`` with a cell list.
+        cutoff_sq: squared list radius (interaction cutoff plus skin).
+    """
+    n, dim = position.shape
+    cells = nbrs.cell_list_fn.update(position, nbrs.cell_list_capacity)
+    id_buffer = cells.id_buffer  # [cells along dim-1, ..., cells along 0, capacity, 1]
+    capacity = id_buffer.shape[dim]
+    buffer_shape = id_buffer.shape[:dim]
+    cells_per_side = buffer_shape[::-1]
+    hash_multipliers = [1]
+    for i in range(1, dim):
+        hash_multipliers.append(hash_multipliers[-1] * buffer_shape[dim - i])
+    shifts = np.stack(np.meshgrid(*[np.arange(-1, 2)] * dim, indexing="ij"), axis=-1).reshape(-1, dim)  # [3^d, dim]
+    cell = sum(jnp.mod(cells.particle_cell_id[:, d, None] + shifts[None, :, d], cells_per_side[d])
+               * hash_multipliers[d] for d in range(dim))  # [n, 3^d]
+    candidate = id_buffer.reshape(-1, capacity)[cell.reshape(-1)].reshape(n, -1)  # [n, m]
+    real = (candidate < n) & (candidate != jnp.arange(n)[:, None])
+    safe = jnp.where(real, candidate, 0)
+    sq = sum((position[:, d].at[safe].get(mode="promise_in_bounds") - position[:, d, None]) ** 2
+             for d in range(dim))
+    keep = real & (sq < cutoff_sq)
+    rank = _prefix_count(keep).astype(jnp.int32)
+    k = nbrs.idx.shape[1]
+    slot = jnp.where(keep & (rank <= k), rank - 1, k) + (jnp.arange(n, dtype=jnp.int32) * (k + 1))[:, None]
+    idx = (jnp.full((n * (k + 1),), n, jnp.int32).at[slot.reshape(-1)].set(candidate.reshape(-1),
+                                                                              mode="promise_in_bounds")
+           .reshape(n, k + 1)[:, :k])
+    error = (nbrs.error.update(partition.PEC.CELL_LIST_OVERFLOW, cells.did_buffer_overflow)
+             .update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(rank[:, -1]) > nbrs.max_occupancy))
+    return dataclasses.replace(nbrs, idx=idx, reference_position=position, error=error)
+
+
+def make_neighbor_search(spec: SolverSpec, capacity_multiplier: float = 1.3,
+                         coordinatewise_rebuild: bool = True) -> NeighborSearch:
     """Builds the jax-md neighbour search for ``spec``'s domain and radii.
 
     Args:
         spec: the static spec (domain, l0, radii, skin).
         capacity_multiplier: head-room of the dense list over the occupancy seen at allocation.
+        coordinatewise_rebuild: rebuild from jax-md's cell list with :func:`_rebuild_dense`
+            (the same list, 3x faster on the CPU); False: jax-md's own ``update``.
     """
     lo = jnp.asarray(spec.domain_lo)
     size = jnp.asarray(spec.domain_hi) - lo
@@ -73,18 +140,25 @@ def make_neighbor_search(spec: SolverSpec, capacity_multiplier: float = 1.3) -> 
         return dataclasses.replace(nbrs, cell_list_fn=cell_list_fns.setdefault(key, nbrs.cell_list_fn))
 
     half_skin_sq = (0.5 * spec.neighbor_skin * spec.l0) ** 2
+    cutoff_sq = (spec.cutoff + spec.neighbor_skin * spec.l0) ** 2  # jax-md lists pairs within r_cutoff + dr_threshold
+
+    def rebuild_if_moved(box_pos, nbrs):
+        if not coordinatewise_rebuild or nbrs.cell_list_fn is None:  # jax-md's all-pairs path in tiny boxes
+            return neighbor_fn.update(box_pos, nbrs)
+        moved = jnp.any(jnp.sum((box_pos - nbrs.reference_position) ** 2, axis=-1) > half_skin_sq)
+        return jax.lax.cond(moved, lambda: _rebuild_dense(box_pos, nbrs, cutoff_sq), lambda: nbrs)
 
     def update(position, nbrs, axis_name=None):
         box_pos = _box_coordinates(position, lo.astype(position.dtype), size.astype(position.dtype))
         if axis_name is None:
-            return neighbor_fn.update(box_pos, nbrs)
-        # Under vmap, jax-md's own `cond` on a batched predicate becomes a `select` that rebuilds every
-        # member's list at every step. Decide once for the whole batch (a collective over the vmapped
-        # axis gives an unbatched predicate, so this stays a real branch): rebuild when any member has
-        # moved more than half the skin; inside, jax-md rebuilds the members that need it.
+            return rebuild_if_moved(box_pos, nbrs)
+        # Under vmap, a `cond` on a batched predicate becomes a `select` that rebuilds every member's
+        # list at every step. Decide once for the whole batch (a collective over the vmapped axis
+        # gives an unbatched predicate, so this stays a real branch): rebuild when any member has
+        # moved more than half the skin; inside, the members that need it are rebuilt.
         moved = jnp.sum((box_pos - nbrs.reference_position) ** 2, axis=-1) > half_skin_sq
         need = jax.lax.psum(jnp.any(moved).astype(jnp.int32), axis_name) > 0
-        return jax.lax.cond(need, lambda: neighbor_fn.update(box_pos, nbrs), lambda: nbrs)
+        return jax.lax.cond(need, lambda: rebuild_if_moved(box_pos, nbrs), lambda: nbrs)
 
     return NeighborSearch(allocate=allocate, update=update)
 

@@ -54,3 +54,52 @@ def test_update_after_moves_within_skin_still_covers(seed, moves):
     new = np.clip(pos + step, 0, 0.15).astype(np.float32)
     nbrs = search.update(new, nbrs)
     assert brute_force_pairs(new, spec.cutoff) <= _pairs_from_list(nbrs.idx)
+
+
+def _cloud_spec(dim):
+    # A box of at least three cells a side, so jax-md keeps a cell list (smaller boxes search all pairs).
+    side = {2: 0.3, 3: 0.2}[dim]
+    return SolverSpec(dim=dim, l0=0.01, domain_lo=(0.0,) * dim, domain_hi=(side,) * dim), side
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 10_000), moves=st.sampled_from([0.1, 0.5, 3.0]))
+def test_coordinatewise_rebuild_equals_jax_md(dim, seed, moves):
+    # The rebuild written one coordinate at a time must give jax-md's own list: the same slots in the
+    # same order and the same overflow bits, whether nothing moved past half the skin (0.1 l0), the
+    # list is rebuilt (0.5 l0), or the moves overflow it (3 l0 packs particles into corners).
+    import jax
+
+    spec, side = _cloud_spec(dim)
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0.0, side, ({2: 600, 3: 1500}[dim], dim)).astype(np.float32)
+    ours, theirs = make_neighbor_search(spec), make_neighbor_search(spec, coordinatewise_rebuild=False)
+    nbrs = ours.allocate(pos)
+    assert nbrs.cell_list_fn is not None
+    new = np.clip(pos + rng.normal(size=pos.shape) * moves * spec.l0, 0, side).astype(np.float32)
+    if moves == 3.0:
+        new = np.where(new > 0.5 * side, side, 0.0).astype(np.float32) * 0.9 + new * 0.1
+    a = jax.jit(ours.update)(new, nbrs)
+    b = jax.jit(theirs.update)(new, nbrs)
+    np.testing.assert_array_equal(np.asarray(a.idx), np.asarray(b.idx))
+    assert int(a.error.code) == int(b.error.code)
+    assert bool(a.did_buffer_overflow) == (moves == 3.0)
+    if moves != 3.0:
+        assert brute_force_pairs(new, spec.cutoff) <= _pairs_from_list(a.idx)
+
+
+def test_coordinatewise_rebuild_under_vmap_rebuilds_each_member_as_alone():
+    import jax
+
+    spec, side = _cloud_spec(2)
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0.0, side, (600, 2)).astype(np.float32)
+    search = make_neighbor_search(spec)
+    nbrs = search.allocate(pos)
+    moved = np.stack([pos, np.clip(pos + rng.normal(size=pos.shape) * 0.5 * spec.l0, 0, side)]).astype(np.float32)
+    batched = jax.tree.map(lambda x: np.stack([x, x]) if hasattr(x, "shape") else x, nbrs)
+    out = jax.jit(jax.vmap(lambda p, nb: search.update(p, nb, axis_name="b"), axis_name="b"))(moved, batched)
+    for m in range(2):
+        alone = jax.jit(search.update)(moved[m], nbrs)
+        np.testing.assert_array_equal(np.asarray(out.idx[m]), np.asarray(alone.idx))
