@@ -59,8 +59,7 @@ def worker(config: dict) -> dict:
     front = r["front"]
     return dict(config, dt=dt, particles=r["particles"], steps=r["steps"],
                 error=r["error"].splitlines()[0] if r["error"] else None,
-                wall_s=r["wall_s_after_compile"] + r["compile_plus_first_chunk_s"],
-                compile_plus_first_chunk_s=r["compile_plus_first_chunk_s"], simulated_s=r["simulated_s"],
+                wall_s=r["wall_s_after_compile"] + r["compile_s"], compile_s=r["compile_s"], simulated_s=r["simulated_s"],
                 cg_iterations_mean=r["cg_iterations_mean"],
                 front_error_ko_mps=front["vs_koshizuka_oka_mps"]["mean_abs"],
                 front_rms_rel_martin_moyce=front["vs_martin_moyce"]["rms_relative"], T=front["T"], Z=front["Z"])

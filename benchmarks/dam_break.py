@@ -37,14 +37,14 @@ def run(l0: float, t_end: float, float64: bool = False, **options):
     kind = np.asarray(scene.state.kind)
     report = obs.dam_break_report(result.times, result.frames["position"], kind, l0, scene.info["column_width"],
                                   tank_width=scene.info["tank_size"][0])
-    sim_time = float(result.times[-1] - result.times[0]) if len(result.times) > 1 else float("nan")
-    steps_per_frame = max(1, round(0.0025 / float(scene.params.dt)))
-    steps_timed = (len(result.times) - min(len(result.times), 10)) * steps_per_frame  # first chunk is compile
+    # Chunks that compiled (the first, a shorter last one) are timed apart: cost over the other steps.
+    steps_timed = result.timed_steps
+    timed_sim_s = steps_timed * float(scene.params.dt)
     return dict(
         l0=l0, float64=float64, options=options, particles=int(len(kind)), fluid=int((kind == 0).sum()),
         dt=float(scene.params.dt), steps=result.n_steps, simulated_s=float(result.times[-1]) if len(result.times) else 0,
-        compile_plus_first_chunk_s=result.compile_time, wall_s_after_compile=result.wall_time,
-        wall_per_simulated_second=result.wall_time / max(sim_time - 10 * 0.0025, 1e-9),
+        compile_s=result.compile_time, wall_s_after_compile=result.wall_time,
+        steps_timed=steps_timed, wall_per_simulated_second=result.wall_time / max(timed_sim_s, 1e-9),
         ms_per_step=1e3 * result.wall_time / max(steps_timed, 1),
         cg_iterations_mean=float(np.mean(result.diagnostics["cg_iterations_mean"])),
         cg_iterations_max=int(np.max(result.diagnostics["cg_iterations_max"])),
@@ -61,12 +61,12 @@ def main():
     r = run(args.l0, args.t_end, args.float64)
     ko = r["front"]["vs_koshizuka_oka_mps"]
     rows = [[r["l0"], r["particles"], r["dt"], r["ms_per_step"], r["wall_per_simulated_second"],
-             r["compile_plus_first_chunk_s"], r["cg_iterations_mean"], ko["mean_abs"],
+             r["compile_s"], r["cg_iterations_mean"], ko["mean_abs"],
              r["front"]["vs_martin_moyce"]["rms_relative"], r["front"]["vs_koshizuka_oka_experiment"]["rms_relative"]]]
     notes = ("Front Z = x/L (L = 0.15 m) against T = t sqrt(2g/L); mean |dZ| against Koshizuka & Oka's MPS curve over "
              "T in [0.4, 2.9]; RMS relative error against the experiments over T in [0.4, 3.0]. "
              + (f"Run error: {r['error']}" if r["error"] else ""))
-    common.write("dam_break", r, ["l0 (m)", "particles", "dt (s)", "ms/step", "wall s per sim s", "compile+1st chunk (s)",
+    common.write("dam_break", r, ["l0 (m)", "particles", "dt (s)", "ms/step", "wall s per sim s", "compiling chunks (s)",
                                   "CG it/step", "mean abs dZ vs K&O MPS", "RMS rel vs Martin-Moyce",
                                   "RMS rel vs K&O exp"], rows, notes)
     import matplotlib

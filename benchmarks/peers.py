@@ -208,16 +208,10 @@ def _collect(code, l0, cores, t_end, out, rc, process_s, timeout=float("nan")) -
 def jaxmps_worker(l0: float, t_end: float, out: str):
     import dam_break
 
-    from jaxmps.rollout import _chunking
-
     r = dam_break.run(l0, t_end)
-    spf = max(1, round(FRAME_DT / r["dt"]))
-    frames = math.ceil(t_end / (spf * r["dt"]) - 1e-9)
-    r["last_chunk_recompiles"] = bool(frames % _chunking(frames, 10))
-    steps_timed = r["wall_s_after_compile"] / (r["ms_per_step"] / 1e3) if r["ms_per_step"] else 0
     r.update(code="jaxmps", total=r["particles"], loop_s=r["wall_s_after_compile"],
-             particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3), steps_timed=steps_timed,
-             startup_excluded="first chunk of 10 frames (compile) excluded",
+             particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3),
+             startup_excluded="chunks that compiled (the first, a shorter last one) excluded",
              status="ok" if not r["error"] else f"crashed: {r['error']}"[:200],
              xla_flags=os.environ.get("XLA_FLAGS", ""))
     Path(out).write_text(json.dumps(r, default=float))

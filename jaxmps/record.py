@@ -154,8 +154,9 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         summary.update(
             steps=result.n_steps, frames=int(len(result.times)), wall_time_s=result.wall_time,
             compile_time_s=result.compile_time, neighbor_reallocations=result.reallocations,
-            wall_per_simulated_second=(result.wall_time / max(result.times[-1] - result.times[0], 1e-12)
-                                       if len(result.times) > 1 else None),
+            timed_steps=result.timed_steps,
+            wall_per_simulated_second=(result.wall_time / (result.timed_steps * float(scene.params.dt))
+                                       if result.timed_steps else None),
             diagnostics=dict(
                 cg_iterations_mean=float(np.mean(d["cg_iterations_mean"])) if len(result.times) else None,
                 cg_iterations_max=int(np.max(d["cg_iterations_max"])) if len(result.times) else None,

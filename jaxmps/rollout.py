@@ -261,10 +261,13 @@ class RunResult:
             ``keep_frames``; else None.
         diagnostics: dict of ``[F]`` arrays (see :class:`FrameDiagnostics`).
         n_steps: steps taken.
-        wall_time: seconds spent stepping (after the first compilation).
-        compile_time: seconds of the first chunk's compilation.
+        wall_time: seconds spent stepping in chunks that ran compiled code (``timed_steps`` steps).
+        compile_time: seconds of the chunks that compiled first (the first chunk, a shorter last
+            chunk, a chunk re-run after a neighbour reallocation): compilation plus their steps.
         reallocations: neighbour-list reallocations after overflow.
         stopped_early: the run stopped at ``stop_when``.
+        timed_steps: steps taken in the chunks ``wall_time`` covers; the cost of a step is
+            ``wall_time / timed_steps``.
     """
 
     state: object
@@ -276,6 +279,22 @@ class RunResult:
     compile_time: float
     reallocations: int
     stopped_early: bool = False
+    timed_steps: int = 0
+
+
+# Call signatures each cached chunk runner has compiled for (keyed by id: the runners live in an
+# lru_cache), so that a chunk that compiles is timed as compilation, not as stepping.
+_compiled_signatures: dict[int, set] = {}
+
+
+def _first_call(run, carry) -> bool:
+    leaves, treedef = jax.tree.flatten(carry)
+    signature = (treedef, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
+    seen = _compiled_signatures.setdefault(id(run), set())
+    if signature in seen:
+        return False
+    seen.add(signature)
+    return True
 
 
 def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_chunk: int = 10, writer=None,
@@ -325,7 +344,7 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
     else:
         carry = start_carry
     all_times, all_frames, all_diag = [], [], []
-    reallocations, compile_time, wall_time = 0, 0.0, 0.0
+    reallocations, compile_time, wall_time, timed_steps = 0, 0.0, 0.0, 0
     frame_index = start_frame
     stopped = False
     bar = None
@@ -339,14 +358,15 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             n = min(fpc, total_frames - frame_index)
             run = runner(n)
             start = carry
+            compiles = _first_call(run, start)
             t0 = time.perf_counter()
             new_carry, frames, diag = run(start, params)
             flags = int(new_carry.flags)
             elapsed = time.perf_counter() - t0
-            if compile_time == 0.0:
-                compile_time = elapsed  # first call: compilation plus one chunk
+            if compiles:
+                compile_time += elapsed  # compilation plus this chunk's steps
             else:
-                wall_time += elapsed
+                wall_time += elapsed  # an overflowed chunk's time counts, its steps (re-run) do not
             if flags & NEIGHBOR_OVERFLOW:
                 # Re-run the chunk from its saved start with a larger list (shapes change: recompiles).
                 reallocations += 1
@@ -357,6 +377,8 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                     raise SimulationError("the neighbour list kept overflowing after 20 reallocations; particles are "
                                           "clustering far beyond the lattice density - reduce dt")
                 continue
+            if not compiles:
+                timed_steps += int(new_carry.step) - int(start.step)
             frames = jax.device_get(frames)
             diag = jax.device_get(diag)
             good = np.ones(n, bool)
@@ -375,7 +397,7 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             if flags:
                 err = _error(flags, new_carry, start, frames, good, dt, frame_index)
                 err.result = _result(new_carry, all_times, all_frames, all_diag, keep_frames, wall_time,
-                                     compile_time, reallocations, False)
+                                     compile_time, reallocations, False, timed_steps)
                 raise err
             carry = new_carry
             if on_chunk is not None:
@@ -394,17 +416,18 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
         if bar is not None:
             bar.close()
     return _result(carry, all_times, all_frames, all_diag, keep_frames, wall_time, compile_time, reallocations,
-                   stopped)
+                   stopped, timed_steps)
 
 
-def _result(carry, all_times, all_frames, all_diag, keep_frames, wall_time, compile_time, reallocations, stopped):
+def _result(carry, all_times, all_frames, all_diag, keep_frames, wall_time, compile_time, reallocations, stopped,
+            timed_steps):
     times = np.concatenate(all_times) if all_times else np.zeros(0)
     frames_out = None
     if keep_frames and all_frames:
         frames_out = {k: np.concatenate([f[k] for f in all_frames]) for k in all_frames[0]}
     return RunResult(state=jax.device_get(carry.state), times=times, frames=frames_out, diagnostics=_stack(all_diag),
                      n_steps=int(carry.step), wall_time=wall_time, compile_time=compile_time,
-                     reallocations=reallocations, stopped_early=stopped)
+                     reallocations=reallocations, stopped_early=stopped, timed_steps=timed_steps)
 
 
 def _stack(diags):

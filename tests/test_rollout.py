@@ -69,6 +69,21 @@ def test_second_run_of_a_scene_does_not_recompile():
     assert again.n_steps > 0
 
 
+def test_chunks_that_compile_are_timed_apart_from_stepping():
+    # 13 frames in chunks of 5 (the chunking falls back to 5 + 5 + 3): the first and the last chunk
+    # compile; only the middle one is timed as stepping. A second run compiles nothing.
+    # a tank of its own, so that no earlier test compiled its shapes
+    scene = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.34, tank_height=0.3)
+    dt = float(scene.params.dt)
+    first = simulate(scene, t_end=13 * 2 * dt, frame_dt=2 * dt, frames_per_chunk=5, progress=False)
+    assert first.n_steps == 26
+    assert first.timed_steps == 10
+    assert first.compile_time > 0 and first.wall_time > 0
+    again = simulate(scene, t_end=13 * 2 * dt, frame_dt=2 * dt, frames_per_chunk=5, progress=False)
+    assert again.timed_steps == again.n_steps == 26
+    assert again.compile_time == 0.0
+
+
 def _with_extra_particle(scene, position):
     """``scene`` with one more fluid particle at ``position``, stored first (moving rows come first)."""
     from jaxmps.state import FLUID, make_state
