@@ -354,6 +354,9 @@ def main():
     ap.add_argument("--reuse", action="store_true",
                     help="reuse the run files of an earlier invocation where they reached t_end")
     ap.add_argument("--quick", action="store_true", help="only l0 = 0.005, 2 cores")
+    ap.add_argument("--keep-other-rows", action="store_true",
+                    help="keep the rows of the previous results/peers.json for the sizes and core counts this "
+                         "invocation does not run again (marked with the commit and date they ran on)")
     ap.add_argument("--_jaxmps-worker", action="store_true", dest="worker", help=argparse.SUPPRESS)
     ap.add_argument("--l0", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--_out", dest="out", help=argparse.SUPPRESS)
@@ -412,6 +415,19 @@ def main():
     if reused:
         plan_notes.append("reused from an earlier invocation of this script (--reuse): " + ", ".join(reused))
 
+    kept_from = None
+    if args.keep_other_rows and (common.RESULTS / "peers.json").exists():
+        old = json.loads((common.RESULTS / "peers.json").read_text())
+        ran = {(r["code"], r["l0"], r["cores"]) for r in results}
+        kept_from = f"commit {old['machine']['commit']}, {old['machine']['date']}"
+        kept = [dict(r, kept_from=kept_from) for r in old["runs"] if (r["code"], r["l0"], r["cores"]) not in ran]
+        results = results + kept
+        if kept:
+            plan_notes.append(f"{len(kept)} rows kept from the previous invocation ({kept_from}): "
+                              + ", ".join(f"{r['code']} l0={r['l0']:g} {r['cores']}c" for r in kept))
+        results.sort(key=lambda r: (-r["l0"], r["cores"]))  # stable: the code order within a size and core count
+        sizes = sorted(set(sizes) | {r["l0"] for r in kept}, reverse=True)
+        cores_list = sorted(set(cores_list) | {r["cores"] for r in kept})
     recorded = mps_basic_rows(sizes, cores_list)
     summary = summarize(results, recorded)
 
@@ -443,8 +459,9 @@ def main():
         "`observables.dam_break_report` on every code's saved fluid positions); mean |dZ| against Koshizuka & Oka's "
         "MPS curve over T in [0.4, 2.9], RMS relative error against the experiments over T in [0.4, 3.0] (only up to "
         "the T a run reached).",
-        "Wall time per simulated second excludes start-up and compilation: jaxmps after its first chunk (10 frames, "
-        "0.025 s simulated, which contains the compile); jax-sph after its compile call (one step with dt = 0); PySPH "
+        "Wall time per simulated second excludes start-up and compilation: jaxmps's chunks that compile (the first, "
+        "of 10 frames, and a shorter last one) are timed apart (rows kept from invocations before commit a9cd9ab "
+        "counted the last chunk's compilation as stepping); jax-sph after its compile call (one step with dt = 0); PySPH "
         "its solve() only (setup with the Cython build excluded; frame output included). Particle-steps/s counts all "
         "particles (fluid + wall/dummy) each code carries.",
         "1 core: `taskset -c 0`, OMP_NUM_THREADS=1, XLA_FLAGS=--xla_cpu_multi_thread_eigen=false "
