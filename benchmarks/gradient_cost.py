@@ -4,7 +4,7 @@
 
 * Cost: wall time of the ensemble-mean run-out (value), of value + forward-mode Jacobian with respect
   to 2 parameters (μ, C_x) and of value + reverse-mode gradient (``jax.checkpoint`` over chunks of
-  ≈√steps), each timed on its second call (after compilation), on the solid dam break at
+  ≈√steps), each the median of three interleaved calls after compilation, on the solid dam break at
   l0 = 5 mm (3,032 particles), 1 member.
 * Memory: XLA's compiled temporary-buffer size (``memory_analysis().temp_size_in_bytes``) of the
   same three functions for 500 to 5,000 steps, and of reverse mode without checkpointing; the
@@ -51,13 +51,20 @@ def main():
     n_cost = 200
     _, obj = objective_for(n_cost, int(round(math.sqrt(n_cost))))
     cost = {}
-    for name, call in [("value", lambda: obj.value(theta)), ("forward_jacobian_2", lambda: obj.jacobian(theta)),
-                       ("reverse_gradient_2", lambda: obj.loss_and_grad(theta, target, scale))]:
-        call()
-        t0 = time.perf_counter()
-        call()
-        cost[name + "_s"] = time.perf_counter() - t0
-        print(name, cost[name + "_s"], flush=True)
+    calls = [("value", lambda: obj.value(theta)), ("forward_jacobian_2", lambda: obj.jacobian(theta)),
+             ("reverse_gradient_2", lambda: obj.loss_and_grad(theta, target, scale))]
+    for _, call in calls:
+        call()  # compile
+    times = {name: [] for name, _ in calls}
+    for _ in range(3):  # interleaved, median of three: single timings on this machine vary by 15 % or more
+        for name, call in calls:
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+    for name, _ in calls:
+        cost[name + "_s"] = float(np.median(times[name]))
+        cost[name + "_runs_s"] = times[name]
+        print(name, times[name], flush=True)
     cost["forward_ratio"] = cost["forward_jacobian_2_s"] / cost["value_s"]
     cost["reverse_ratio"] = cost["reverse_gradient_2_s"] / cost["value_s"]
 
@@ -84,7 +91,8 @@ def main():
                  ["steps", "chunk", "value (MiB)", "forward, 2 params (MiB)", "reverse, checkpointed (MiB)",
                   "reverse, no checkpoint (MiB)"], table,
                  notes=(f"Solid dam break, l0 = 5 mm (3,032 particles), 1 member, run-out of (mu, c_x). Memory: XLA "
-                        f"temporary buffers of the compiled function. Cost over {n_cost} steps (second call): value "
+                        f"temporary buffers of the compiled function. Cost over {n_cost} steps (median of 3 interleaved calls "
+                        f"after compilation): value "
                         f"{cost['value_s']:.1f} s, value + forward Jacobian {cost['forward_jacobian_2_s']:.1f} s "
                         f"({cost['forward_ratio']:.2f}x), value + reverse gradient {cost['reverse_gradient_2_s']:.1f} s "
                         f"({cost['reverse_ratio']:.2f}x)."))

@@ -21,6 +21,7 @@ import dataclasses
 import functools
 import math
 import time
+import weakref
 from typing import Callable
 
 import jax
@@ -282,15 +283,16 @@ class RunResult:
     timed_steps: int = 0
 
 
-# Call signatures each cached chunk runner has compiled for (keyed by id: the runners live in an
-# lru_cache), so that a chunk that compiles is timed as compilation, not as stepping.
-_compiled_signatures: dict[int, set] = {}
+# The call signatures each chunk runner has compiled for, so that a chunk that compiles is timed as
+# compilation, not as stepping (weak keys: a runner dropped from the lru_cache takes its entry along).
+_compiled_signatures: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _first_call(run, carry) -> bool:
+    """Whether ``run(carry, ...)`` compiles: the first call with this carry's shapes and static fields."""
     leaves, treedef = jax.tree.flatten(carry)
     signature = (treedef, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
-    seen = _compiled_signatures.setdefault(id(run), set())
+    seen = _compiled_signatures.setdefault(run, set())
     if signature in seen:
         return False
     seen.add(signature)
