@@ -415,7 +415,6 @@ def main():
     if reused:
         plan_notes.append("reused from an earlier invocation of this script (--reuse): " + ", ".join(reused))
 
-    kept_from = None
     if args.keep_other_rows and (common.RESULTS / "peers.json").exists():
         old = json.loads((common.RESULTS / "peers.json").read_text())
         ran = {(r["code"], r["l0"], r["cores"]) for r in results}
