@@ -419,11 +419,14 @@ def main():
         old = json.loads((common.RESULTS / "peers.json").read_text())
         ran = {(r["code"], r["l0"], r["cores"]) for r in results}
         kept_from = f"commit {old['machine']['commit']}, {old['machine']['date']}"
-        kept = [dict(r, kept_from=kept_from) for r in old["runs"] if (r["code"], r["l0"], r["cores"]) not in ran]
+        # a row the previous table had itself kept keeps its own origin
+        kept = [dict(r, kept_from=r.get("kept_from", kept_from)) for r in old["runs"]
+                if (r["code"], r["l0"], r["cores"]) not in ran]
         results = results + kept
-        if kept:
-            plan_notes.append(f"{len(kept)} rows kept from the previous invocation ({kept_from}): "
-                              + ", ".join(f"{r['code']} l0={r['l0']:g} {r['cores']}c" for r in kept))
+        for origin in sorted({r["kept_from"] for r in kept}):
+            from_there = [r for r in kept if r["kept_from"] == origin]
+            plan_notes.append(f"{len(from_there)} rows kept from an earlier invocation ({origin}): "
+                              + ", ".join(f"{r['code']} l0={r['l0']:g} {r['cores']}c" for r in from_there))
         results.sort(key=lambda r: (-r["l0"], r["cores"]))  # stable: the code order within a size and core count
         sizes = sorted(set(sizes) | {r["l0"] for r in kept}, reverse=True)
         cores_list = sorted(set(cores_list) | {r["cores"] for r in kept})
