@@ -174,11 +174,15 @@ def friction_acceleration(velocity, solid, geometry: PairGeometry, w_laplacian, 
     return jnp.where(own(solid, geometry)[:, None], magnitude[:, None] * direction, 0.0)
 
 
+def _ball_scale(norm_sq, radius):
+    """Factor ``[...]`` that projects vectors of squared norm ``norm_sq`` onto balls of radius ``radius``."""
+    norm = jnp.sqrt(norm_sq + 1e-30)
+    return jnp.where(radius > 0, radius / jnp.maximum(norm, radius), 0.0)
+
+
 def _clip_to_ball(impulse, radius):
     """Projects ``[..., dim]`` vectors onto balls of radius ``[...]`` (smooth away from |v| = radius)."""
-    norm = jnp.sqrt(jnp.sum(impulse * impulse, axis=-1) + 1e-30)
-    scale = radius / jnp.maximum(norm, radius)
-    return impulse * jnp.where(radius > 0, scale, 0.0)[..., None]
+    return impulse * _ball_scale(jnp.sum(impulse * impulse, axis=-1), radius)[..., None]
 
 
 def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budget, sweeps: int,
@@ -309,9 +313,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
             slip.append((u_rows[:, d] + delta)[:, None] - v_j)
         normal_part = sum(slip[d] * unit[d] for d in range(dim))
         trial = tuple(impulse[d] - step_weight * (slip[d] - normal_part * unit[d]) for d in range(dim))
-        # projection onto the ball |λ_ij| <= capacity_ij (as _clip_to_ball)
-        norm = jnp.sqrt(sum(t * t for t in trial) + 1e-30)
-        scale = jnp.where(radius > 0, radius / jnp.maximum(norm, radius), 0.0)
+        scale = _ball_scale(sum(t * t for t in trial), radius)  # onto the ball |λ_ij| <= capacity_ij
         return tuple(t * scale for t in trial)
 
     def sweep(k, carry):
