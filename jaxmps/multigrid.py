@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+
 COARSEST_CELLS = 64
 """Grids with at most this many cells are solved with a dense inverse."""
 
@@ -238,28 +239,27 @@ def make_preconditioner(hierarchy: GridHierarchy, fine_inv_diag: jax.Array, mg: 
     mg = jax.tree_util.tree_map(jax.lax.stop_gradient, mg)
     fine_inv_diag = jax.lax.stop_gradient(fine_inv_diag)
     cells0 = math.prod(hierarchy.shapes[0])
-    barrier = jax.lax.optimization_barrier
 
-    def smooth(x, r, matvec, inv_diag, count):
-        for _ in range(count):
-            x = barrier(x + omega * inv_diag * (r - matvec(x)))
-        return x
+    def smooth(x, r, matvec, inv_diag):
+        # A loop, not unrolled sweeps: XLA:CPU fuses unrolled sweeps and the slices of their stencils
+        # into one another and recomputes every earlier sweep at each of a cell's neighbours (and
+        # strips optimization barriers before fusion); a loop boundary makes each sweep a grid in
+        # memory. Same arithmetic, same result: 15.7 -> 12.5 ms per dam-break step at 3,032 particles.
+        return jax.lax.fori_loop(0, coarse_sweeps, lambda _, x: x + omega * inv_diag * (r - matvec(x)), x)
 
     def grid_cycle(level, r):
         if level == len(hierarchy.shapes) - 1:
             return (mg.coarsest_inverse @ r.reshape(-1)).reshape(r.shape)
         stencil, inv_c, reach = mg.stencils[level], mg.inv_center[level], hierarchy.reaches[level]
         matvec = lambda v: stencil_apply(stencil, v, reach)
-        x = barrier(omega * inv_c * r)
-        x = smooth(x, r, matvec, inv_c, coarse_sweeps - 1)
-        coarse = grid_cycle(level + 1, barrier(restrict_grid(r - matvec(x))))
-        x = barrier(x + prolong_grid(coarse, r.shape))
-        return smooth(x, r, matvec, inv_c, coarse_sweeps)
+        x = smooth(jnp.zeros_like(r), r, matvec, inv_c)  # the first sweep from zero is omega D^-1 r
+        coarse = grid_cycle(level + 1, restrict_grid(r - matvec(x)))
+        return smooth(x + prolong_grid(coarse, r.shape), r, matvec, inv_c)
 
     def apply(r):
         r = jnp.where(mg.unknown, r, 0.0)
-        coarse = barrier(jax.ops.segment_sum(r, mg.cell, num_segments=cells0).reshape(hierarchy.shapes[0]))
-        correction = barrier(grid_cycle(0, coarse)).reshape(-1)[mg.cell]
+        coarse = jax.ops.segment_sum(r, mg.cell, num_segments=cells0).reshape(hierarchy.shapes[0])
+        correction = grid_cycle(0, coarse).reshape(-1)[mg.cell]
         return jnp.where(mg.unknown, omega * fine_inv_diag * r + correction, 0.0)
 
     return apply
