@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .neighbors import slot_sum
 
 COARSEST_CELLS = 64
 """Grids with at most this many cells are solved with a dense inverse."""
@@ -205,8 +206,7 @@ def build(hierarchy: GridHierarchy, idx: jax.Array, off: jax.Array, diagonal: ja
     # Each row's couplings summed per stencil offset (masked sums over the slots), then the rows
     # summed per cell: a scatter of [rows, S] instead of one of every slot (5x faster in the step).
     flat_offset = _flat_offset(offset, reach)
-    per_row = jnp.stack([jnp.sum(jnp.where(flat_offset == s, -off, 0.0), axis=1) for s in range(stencil_size)],
-                        axis=1)
+    per_row = jnp.stack([slot_sum(jnp.where(flat_offset == s, -off, 0.0)) for s in range(stencil_size)], axis=1)
     per_row = per_row.at[:, center].add(jnp.where(unknown, diagonal, 0.0))
     stencil = jax.ops.segment_sum(per_row, cell, num_segments=cells).T.reshape((stencil_size,) + shape)
     stencils, inv_center = [], []

@@ -229,14 +229,78 @@ def gather(values: jax.Array, geometry: PairGeometry) -> jax.Array:
     return values.at[geometry.idx].get(mode="promise_in_bounds")
 
 
+SLOT_BLOCK = 8
+"""Width of the column blocks :func:`slot_sum` adds before it adds the block's columns."""
+
+
+def _column_sum(x: jax.Array) -> jax.Array:
+    """``[rows, k]`` → ``[rows]``: blocks of ``SLOT_BLOCK`` columns added, then the columns of the block
+    sum and the ``k mod SLOT_BLOCK`` left over (a third of the operations of a column-by-column sum, so
+    the step compiles 1.5–3 s faster, at the same speed)."""
+    k = x.shape[1]
+    if k < 2 * SLOT_BLOCK:
+        block, start = x[:, :1], 1
+    else:
+        block, start = x[:, :SLOT_BLOCK], k - k % SLOT_BLOCK
+        for first in range(SLOT_BLOCK, start, SLOT_BLOCK):
+            block = block + x[:, first:first + SLOT_BLOCK]
+    acc = block[:, 0]
+    for column in range(1, block.shape[1]):
+        acc = acc + block[:, column]
+    for column in range(start, k):
+        acc = acc + x[:, column]
+    return acc
+
+
+@jax.custom_jvp
+def _slot_sum_by_columns(x: jax.Array) -> jax.Array:
+    return _column_sum(x)
+
+
+@_slot_sum_by_columns.defjvp
+def _slot_sum_by_columns_jvp(primals, tangents):
+    (x,), (x_dot,) = primals, tangents
+    # The tangent as a product with ones: its transpose (reverse mode) is a broadcast, where the
+    # transpose of the column-by-column sum would add k padded copies of [rows, k] (3.5x slower).
+    return _column_sum(x), x_dot @ jnp.ones((x_dot.shape[1],), x_dot.dtype)
+
+
+def slot_sum(x: jax.Array) -> jax.Array:
+    """``Σ_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]``.
+
+    On the CPU the slots are added column by column (:func:`_column_sum`), which XLA fuses into
+    one loop over the rows; ``jnp.sum(x, axis=1)`` is handed to a library reduction after ``x`` is materialised,
+    and costs several times more on short rows (59 slots, 2,408 rows: 75 against 240 µs for the
+    pressure operator's product with a vector in a loop; the 3,032-particle dam-break step fell
+    from 9.1 to 7.8 ms). Other backends use ``jnp.sum``. The sum is exact up to the order of the
+    additions.
+    """
+    if x.shape[1] == 0:
+        return jnp.zeros(x.shape[:1], x.dtype)
+    if jax.default_backend() != "cpu":
+        return jnp.sum(x, axis=1)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        return _column_sum(x)
+    return _slot_sum_by_columns(x)
+
+
+def slot_min(x: jax.Array) -> jax.Array:
+    """``min_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]`` (see :func:`slot_sum`)."""
+    if jax.default_backend() != "cpu" or x.shape[1] == 0:
+        return jnp.min(x, axis=1)
+    acc = x[:, 0]
+    for slot in range(1, x.shape[1]):
+        acc = jnp.minimum(acc, x[:, slot])
+    return acc
+
+
 def weighted_neighbor_sum(vectors: jax.Array, geometry: PairGeometry, w: jax.Array) -> jax.Array:
     """``Σ_j w_ij v_j`` for ``[n, dim]`` vectors → ``[rows, dim]``.
 
     One component at a time on ``[rows, k]`` arrays: XLA:CPU vectorises these far better than a
     ``[rows, k, dim]`` gather with a trailing dimension of 2 or 3.
     """
-    return jnp.stack([jnp.sum(w * gather(vectors[:, d], geometry), axis=1) for d in range(vectors.shape[-1])],
-                     axis=-1)
+    return jnp.stack([slot_sum(w * gather(vectors[:, d], geometry)) for d in range(vectors.shape[-1])], axis=-1)
 
 
 def brute_force_pairs(position, cutoff):

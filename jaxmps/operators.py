@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from .kernels import weight
-from .neighbors import PairGeometry, gather, own
+from .neighbors import PairGeometry, gather, own, slot_min, slot_sum
 
 
 def pair_weights(geometry: PairGeometry, radius: float, neighbor_mask=None) -> jax.Array:
@@ -26,12 +26,12 @@ def pair_weights(geometry: PairGeometry, radius: float, neighbor_mask=None) -> j
 
 def number_density(w: jax.Array) -> jax.Array:
     """``n_i = Σ_j w_ij`` → ``[n]``."""
-    return jnp.sum(w, axis=1)
+    return slot_sum(w)
 
 
 def neighbor_count(w: jax.Array) -> jax.Array:
     """Number of neighbours with non-zero weight → ``[n]`` int."""
-    return jnp.sum(w > 0, axis=1)
+    return slot_sum((w > 0).astype(jnp.int32))
 
 
 def laplacian(values: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float, lam: float) -> jax.Array:
@@ -46,7 +46,7 @@ def laplacian(values: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float
     dim = geometry.displacement.shape[-1]
     scale = 2.0 * dim / (lam * n0)
     if values.ndim == 1:
-        return scale * jnp.sum((gather(values, geometry) - own(values, geometry)[:, None]) * w, axis=1)
+        return scale * slot_sum((gather(values, geometry) - own(values, geometry)[:, None]) * w)
     # one component at a time on [n, k] arrays (faster on the CPU than a trailing dimension of 2-3)
     return jnp.stack([laplacian(values[:, c], geometry, w, n0, lam) for c in range(values.shape[-1])], axis=-1)
 
@@ -72,7 +72,7 @@ def gradient(values: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float,
     ref = own(values, geometry) if reference is None else reference
     diff = gather(values, geometry) - ref[:, None]
     coef = diff * _inverse_square(geometry, w)
-    return (dim / n0) * jnp.einsum("nk,nkd->nd", coef, geometry.displacement)
+    return (dim / n0) * jnp.stack([slot_sum(coef * geometry.displacement[..., d]) for d in range(dim)], axis=-1)
 
 
 def gradient_correction_matrix(geometry: PairGeometry, w: jax.Array, n0: float, min_det: float = 0.2) -> jax.Array:
@@ -90,7 +90,7 @@ def gradient_correction_matrix(geometry: PairGeometry, w: jax.Array, n0: float, 
     x = [geometry.displacement[..., d] for d in range(dim)]
     # the symmetric moment matrix entry by entry, then its inverse in closed form (adjugate over
     # determinant): batched LAPACK calls on [n, 2, 2] cost twice as much on the CPU
-    m = {(a, b): jnp.sum(coef * x[a] * x[b], axis=1) for a in range(dim) for b in range(a, dim)}
+    m = {(a, b): slot_sum(coef * x[a] * x[b]) for a in range(dim) for b in range(a, dim)}
     entry = lambda a, b: m[(min(a, b), max(a, b))]  # noqa: E731
     if dim == 2:
         det = entry(0, 0) * entry(1, 1) - entry(0, 1) ** 2
@@ -117,7 +117,7 @@ def symmetric_gradient(values, geometry: PairGeometry, w, n0: float, reference) 
     total = (own(values, geometry)[:, None] + gather(values, geometry) - own(reference, geometry)[:, None]
              - gather(reference, geometry))
     coef = total * _inverse_square(geometry, w)
-    return (dim / n0) * jnp.einsum("nk,nkd->nd", coef, geometry.displacement)
+    return (dim / n0) * jnp.stack([slot_sum(coef * geometry.displacement[..., d]) for d in range(dim)], axis=-1)
 
 
 def divergence(vectors: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float) -> jax.Array:
@@ -126,10 +126,10 @@ def divergence(vectors: jax.Array, geometry: PairGeometry, w: jax.Array, n0: flo
     rows = geometry.idx.shape[0]
     proj = sum((gather(vectors[:, d], geometry) - vectors[:rows, d, None]) * geometry.displacement[..., d]
                for d in range(dim))
-    return (dim / n0) * jnp.sum(proj * _inverse_square(geometry, w), axis=1)
+    return (dim / n0) * slot_sum(proj * _inverse_square(geometry, w))
 
 
 def neighborhood_min(values: jax.Array, geometry: PairGeometry, w: jax.Array) -> jax.Array:
     """``φ̂_i = min(φ_i, min_{j: w_ij>0} φ_j)`` → ``[n]``."""
     neighbor_values = jnp.where(w > 0, gather(values, geometry), jnp.inf)
-    return jnp.minimum(own(values, geometry), jnp.min(neighbor_values, axis=1))
+    return jnp.minimum(own(values, geometry), slot_min(neighbor_values))

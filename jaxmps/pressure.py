@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import multigrid as multigrid_lib
-from .neighbors import PairGeometry
+from .neighbors import PairGeometry, slot_sum
 from .spec import SolverSpec
 
 
@@ -111,7 +111,7 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
     idx = jnp.where(in_rows, geometry.idx, 0)
     unknown_j = in_rows & unknown.at[idx].get(mode="promise_in_bounds")
     off = jnp.where(unknown[:, None] & unknown_j, coef * w_laplacian, 0.0)
-    diag = coef * jnp.sum(w_laplacian, axis=1) + rho * spec.compressibility / dt**2
+    diag = coef * slot_sum(w_laplacian) + rho * spec.compressibility / dt**2
     if missing_weight is not None:
         diag = diag + coef * missing_weight
     diag = jnp.where(unknown, diag, 1.0)
@@ -162,7 +162,7 @@ def preconditioner(spec: SolverSpec, system: PressureSystem):
 def apply(system: PressureSystem, v: jax.Array) -> jax.Array:
     """``A v`` → ``[n]``."""
     # idx holds only valid particle indices (empty slots point at 0 with zero coupling).
-    return system.diagonal * v - jnp.sum(system.off * v.at[system.idx].get(mode="promise_in_bounds"), axis=1)
+    return system.diagonal * v - slot_sum(system.off * v.at[system.idx].get(mode="promise_in_bounds"))
 
 
 STALL_FLOOR_EPS = 1000.0
@@ -248,7 +248,7 @@ def _solve_jvp(spec, tol, max_iter, primals, tangents):
     system_dot, b_dot, _ = tangents
     x, k, rel = solve(spec, tol, max_iter, system, b, x0)
     # A ẋ = ḃ - Ȧ x, with Ȧ built from the tangents of the coefficients.
-    a_dot_x = system_dot.diagonal * x - jnp.sum(system_dot.off * x[system.idx], axis=1)
+    a_dot_x = system_dot.diagonal * x - slot_sum(system_dot.off * x[system.idx])
     rhs = b_dot - a_dot_x
     precondition = preconditioner(spec, system)
 

@@ -68,9 +68,10 @@ def test_still_water_stays_near_hydrostatic(still_water):
         assert np.sqrt(np.mean(speed**2)) < 0.02 * still_water["sqrt_gH"]
 
 
-@pytest.mark.xfail(strict=True, reason="bottom pressure std over time 0.5 % in some runs, 3.3-6.3 % in others that "
-                                       "differ by dt x (1 +- 1e-5) (target < 2 % in every run): the statistics of "
-                                       "the 400-particle column are chaotic; see benchmarks/README.md")
+@pytest.mark.xfail(strict=True, reason="bottom pressure std over time 1.1, 0.48 and 3.0 % in the three runs that "
+                                       "differ by dt x (1, 1 +- 1e-5) (0.5-7.6 % on earlier code; target < 2 % in "
+                                       "every run): the statistics of the 400-particle column are chaotic; see "
+                                       "benchmarks/README.md")
 def test_still_water_bottom_pressure_is_steady(still_water):
     stds = [run["ratio"].std() for run in still_water["runs"]]
     assert max(stds) < 0.02, f"bottom pressure std over time {np.round(stds, 4)} rho g (H - y)"
@@ -83,7 +84,8 @@ def test_still_water_keeps_every_particle_in_the_tank(still_water):
         assert pos[..., 0].min() > -half and pos[..., 0].max() < 0.2 + half and pos[..., 1].min() > -half
 
 
-@pytest.mark.xfail(strict=True, reason="mean bottom pressure 0.90-1.06 rho g (H - y) over the runs at l0 = 1 cm "
+@pytest.mark.xfail(strict=True, reason="mean bottom pressure 1.052, 1.054 and 0.901 rho g (H - y) in the three runs "
+                                       "at l0 = 1 cm (0.90-1.06 on earlier code) "
                                        "(target within 3 % in every run): the default virtual surface puts P = 0 "
                                        "1.2 spacings above the top row (+5.6 % in a steady run), and the chaotic "
                                        "runs dip below; see docs/model.md")
@@ -92,7 +94,8 @@ def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
     assert max(abs(m - 1.0) for m in means) < 0.03, f"mean bottom pressure {np.round(means, 4)} rho g (H - y)"
 
 
-@pytest.mark.xfail(strict=True, reason="measured max spurious speed 6-13 % of sqrt(gH) at l0 = 1 cm (target 1 %): "
+@pytest.mark.xfail(strict=True, reason="measured max spurious speed 7.3, 8.2 and 5.1 % of sqrt(gH) in the three runs "
+                                       "at l0 = 1 cm (6-13 % on earlier code; target 1 %): "
                                        "the square-lattice shear mode of the min-pressure gradient; see "
                                        "benchmarks/README.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):

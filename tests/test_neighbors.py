@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from jaxmps.neighbors import brute_force_pairs, make_neighbor_search
+from jaxmps.neighbors import brute_force_pairs, make_neighbor_search, slot_min, slot_sum
 from jaxmps.spec import SolverSpec
 
 
@@ -103,3 +103,25 @@ def test_coordinatewise_rebuild_under_vmap_rebuilds_each_member_as_alone():
     for m in range(2):
         alone = jax.jit(search.update)(moved[m], nbrs)
         np.testing.assert_array_equal(np.asarray(out.idx[m]), np.asarray(alone.idx))
+
+
+@settings(max_examples=25, deadline=None)
+@given(k=st.integers(1, 70), seed=st.integers(0, 10_000))
+def test_slot_sum_and_min_equal_numpy_with_both_derivatives(k, seed):
+    """The column-blocked slot sum is the row sum for every slot count (blocks, remainder), its forward and
+    reverse derivatives are the row sum's, and the slot minimum is the row minimum."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=(7, k)), jnp.float32)
+    t = jnp.asarray(rng.normal(size=(7, k)), jnp.float32)
+    np.testing.assert_allclose(slot_sum(x), np.asarray(x, np.float64).sum(1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(slot_min(x), np.asarray(x).min(1))
+    counts = jnp.asarray(rng.integers(0, 2, (7, k)), jnp.int32)
+    np.testing.assert_array_equal(slot_sum(counts), np.asarray(counts).sum(1))
+    _, tangent = jax.jvp(slot_sum, (x,), (t,))
+    np.testing.assert_allclose(tangent, np.asarray(t, np.float64).sum(1), rtol=1e-5, atol=1e-5)
+    weights = jnp.asarray(rng.normal(size=7), jnp.float32)
+    cotangent = jax.grad(lambda y: jnp.sum(weights * slot_sum(y)))(x)
+    np.testing.assert_allclose(cotangent, np.broadcast_to(np.asarray(weights)[:, None], (7, k)), rtol=1e-6)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..neighbors import PairGeometry, gather, own
+from ..neighbors import PairGeometry, gather, own, slot_sum
 from . import note_traced
 
 
@@ -36,5 +36,5 @@ def collide(velocity, moving, geometry: PairGeometry, distance_limit, restitutio
     # Equal masses share the impulse; a fixed partner takes none of it.
     share = jnp.where(moving_j, 0.5, 1.0) * (1.0 + restitution)
     impulse = jnp.where(close & (approach > 0), share * approach, 0.0)
-    dv = -jnp.stack([jnp.sum(impulse * normal[d], axis=1) for d in range(dim)], axis=-1)
+    dv = -jnp.stack([slot_sum(impulse * normal[d]) for d in range(dim)], axis=-1)
     return jnp.where(own(moving, geometry)[:, None], u_i + dv, u_i)

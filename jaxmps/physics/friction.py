@@ -49,7 +49,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..neighbors import PairGeometry, gather, own, weighted_neighbor_sum
+from ..neighbors import PairGeometry, gather, own, slot_sum, weighted_neighbor_sum
 from ..operators import _inverse_square, laplacian
 from . import note_traced
 
@@ -165,9 +165,10 @@ def friction_acceleration(velocity, solid, geometry: PairGeometry, w_laplacian, 
     a = laplacian(velocity, geometry, w_laplacian, n0, lam)
     eps = 1e-6 / l0**2
     direction = a / jnp.sqrt(jnp.sum(a * a, axis=-1, keepdims=True) + eps**2)
-    wsum = jnp.sum(w_laplacian, axis=1)
-    relative = jnp.sum((gather(velocity, geometry) - own(velocity, geometry)[:, None, :]) * w_laplacian[..., None],
-                       axis=1)
+    wsum = slot_sum(w_laplacian)
+    u_rows = own(velocity, geometry)
+    relative = jnp.stack([slot_sum((gather(velocity[:, d], geometry) - u_rows[:, d, None]) * w_laplacian)
+                          for d in range(velocity.shape[-1])], axis=-1)
     relative = relative / jnp.where(wsum > 0, wsum, 1.0)[:, None]
     relative_speed = jnp.sqrt(jnp.sum(relative * relative, axis=-1) + (1e-12) ** 2)
     magnitude = jnp.minimum(mu * normal_force / mass, relative_speed / dt)
@@ -218,7 +219,7 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
     note_traced("friction")
     rows = geometry.idx.shape[0]
     n = velocity.shape[0]
-    wsum = jnp.sum(w_laplacian, axis=1)
+    wsum = slot_sum(w_laplacian)
     inv_wsum = 1.0 / jnp.where(wsum > 0, wsum, 1.0)
     is_solid = own(solid, geometry)
     radius = jnp.where(is_solid & (wsum > 0), budget, 0.0)
@@ -291,7 +292,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
     note_traced("friction")
     rows = geometry.idx.shape[0]
     n = velocity.shape[0]
-    s_own = jnp.sum(w_contact, axis=1)
+    s_own = slot_sum(w_contact)
     s_all = jnp.concatenate([s_own, jnp.zeros((n - rows,), s_own.dtype)])
     s_j = gather(s_all, geometry)
     step_weight = relaxation * w_contact / jnp.where(s_own[:, None] + s_j > 0, s_own[:, None] + s_j, 1.0)
@@ -308,7 +309,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
     def projected_step(impulse):
         slip = []
         for d in range(dim):
-            delta = jnp.sum(impulse[d], axis=1)
+            delta = slot_sum(impulse[d])
             v_j = jnp.where(moves_j, gather(velocity[:, d] + jnp.concatenate([delta, padding]), geometry), 0.0)
             slip.append((u_rows[:, d] + delta)[:, None] - v_j)
         normal_part = sum(slip[d] * unit[d] for d in range(dim))
@@ -327,7 +328,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
 
     zero = tuple(jnp.zeros(geometry.distance.shape, velocity.dtype) for _ in range(dim))
     impulse, _ = jax.lax.fori_loop(0, sweeps, sweep, (zero, zero))
-    total = jnp.stack([jnp.sum(impulse[d], axis=1) for d in range(dim)], axis=-1)
+    total = jnp.stack([slot_sum(impulse[d]) for d in range(dim)], axis=-1)
     return jnp.where(own(solid, geometry)[:, None], total, 0.0)
 
 
@@ -339,9 +340,11 @@ def strain_rate(velocity, geometry: PairGeometry, w_gradient, n0_gradient) -> ja
     shear ``u_x = γ̇ y`` gives ``γ̇``. A small floor keeps ``sqrt`` off zero for differentiation.
     """
     dim = geometry.displacement.shape[-1]
-    du = gather(velocity, geometry) - own(velocity, geometry)[:, None, :]
+    u_rows = own(velocity, geometry)
     coef = _inverse_square(geometry, w_gradient)
-    grad = (dim / n0_gradient) * jnp.einsum("nk,nka,nkb->nab", coef, du, geometry.displacement)
+    du = [(gather(velocity[:, a], geometry) - u_rows[:, a, None]) * coef for a in range(dim)]
+    grad = (dim / n0_gradient) * jnp.stack([jnp.stack([slot_sum(du[a] * geometry.displacement[..., b])
+                                                        for b in range(dim)], axis=-1) for a in range(dim)], axis=-2)
     sym = 0.5 * (grad + jnp.swapaxes(grad, -1, -2))
     trace = jnp.trace(sym, axis1=-2, axis2=-1)
     dev = sym - trace[:, None, None] * jnp.eye(dim, dtype=sym.dtype) / dim
@@ -394,11 +397,13 @@ def viscoplastic_friction(velocity, solid, moving_j, geometry: PairGeometry, w_l
     pair_nu = jnp.where(solid_j, 2.0 * nu[:, None] * nu_j / jnp.maximum(nu[:, None] + nu_j, 1e-30), nu[:, None])
     coupling = dt * (2.0 * dim / (lam * n0_laplacian)) * pair_nu * w_laplacian  # [rows, k]
     coupling = jnp.where(is_solid[:, None], coupling, 0.0)
-    diagonal = 1.0 + jnp.sum(coupling, axis=1)
+    diagonal = 1.0 + slot_sum(coupling)
     off = jnp.where(solid_j, coupling, 0.0)  # solid neighbours are unknowns (solids are never trailing dummies)
     # known neighbours (walls at rest, other moving kinds at their velocity) go to the right-hand side
-    given = jnp.where((~solid_j & moving_j)[..., None], gather(velocity, geometry), 0.0)
-    rhs = jnp.where(is_solid[:, None], u_rows + jnp.einsum("nk,nkd->nd", coupling, given), 0.0)
+    known = ~solid_j & moving_j
+    given = jnp.stack([slot_sum(jnp.where(known, coupling * gather(velocity[:, d], geometry), 0.0))
+                       for d in range(dim)], axis=-1)
+    rhs = jnp.where(is_solid[:, None], u_rows + given, 0.0)
 
     def operator(v):
         full = jnp.concatenate([v, jnp.zeros((n - rows, dim), v.dtype)])
