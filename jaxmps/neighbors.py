@@ -233,23 +233,27 @@ SLOT_BLOCK = 8
 """Width of the column blocks :func:`slot_sum` adds before it adds the block's columns."""
 
 
-def _column_sum(x: jax.Array) -> jax.Array:
-    """``[rows, k]`` → ``[rows]``: blocks of ``SLOT_BLOCK`` columns added, then the columns of the block
-    sum and the ``k mod SLOT_BLOCK`` left over (a third of the operations of a column-by-column sum, so
-    the step compiles 1.5–3 s faster, at the same speed)."""
+def _column_reduce(x: jax.Array, combine) -> jax.Array:
+    """``[rows, k]`` → ``[rows]`` by ``combine`` (add, minimum): blocks of ``SLOT_BLOCK`` columns combined,
+    then the columns of the block and the ``k mod SLOT_BLOCK`` left over (a third of the operations of a
+    column-by-column chain, so the step compiles 1.5–3 s faster, at the same speed)."""
     k = x.shape[1]
     if k < 2 * SLOT_BLOCK:
         block, start = x[:, :1], 1
     else:
         block, start = x[:, :SLOT_BLOCK], k - k % SLOT_BLOCK
         for first in range(SLOT_BLOCK, start, SLOT_BLOCK):
-            block = block + x[:, first:first + SLOT_BLOCK]
+            block = combine(block, x[:, first:first + SLOT_BLOCK])
     acc = block[:, 0]
     for column in range(1, block.shape[1]):
-        acc = acc + block[:, column]
+        acc = combine(acc, block[:, column])
     for column in range(start, k):
-        acc = acc + x[:, column]
+        acc = combine(acc, x[:, column])
     return acc
+
+
+def _column_sum(x: jax.Array) -> jax.Array:
+    return _column_reduce(x, jnp.add)
 
 
 @jax.custom_jvp
@@ -269,8 +273,8 @@ def slot_sum(x: jax.Array) -> jax.Array:
     """``Σ_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]``.
 
     On the CPU the slots are added column by column (:func:`_column_sum`), which XLA fuses into
-    one loop over the rows; ``jnp.sum(x, axis=1)`` is handed to a library reduction after ``x`` is materialised,
-    and costs several times more on short rows (59 slots, 2,408 rows: 75 against 240 µs for the
+    one loop over the rows; ``jnp.sum(x, axis=1)`` is handed to a library reduction after ``x`` is
+    materialised, and costs several times more on short rows (59 slots, 2,408 rows: 75 against 240 µs for the
     pressure operator's product with a vector in a loop; the 3,032-particle dam-break step fell
     from 9.1 to 7.8 ms). Other backends use ``jnp.sum``. The sum is exact up to the order of the
     additions.
@@ -288,10 +292,7 @@ def slot_min(x: jax.Array) -> jax.Array:
     """``min_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]`` (see :func:`slot_sum`)."""
     if jax.default_backend() != "cpu" or x.shape[1] == 0:
         return jnp.min(x, axis=1)
-    acc = x[:, 0]
-    for slot in range(1, x.shape[1]):
-        acc = jnp.minimum(acc, x[:, slot])
-    return acc
+    return _column_reduce(x, jnp.minimum)
 
 
 def weighted_neighbor_sum(vectors: jax.Array, geometry: PairGeometry, w: jax.Array) -> jax.Array:

@@ -400,9 +400,7 @@ def viscoplastic_friction(velocity, solid, moving_j, geometry: PairGeometry, w_l
     diagonal = 1.0 + slot_sum(coupling)
     off = jnp.where(solid_j, coupling, 0.0)  # solid neighbours are unknowns (solids are never trailing dummies)
     # known neighbours (walls at rest, other moving kinds at their velocity) go to the right-hand side
-    known = ~solid_j & moving_j
-    given = jnp.stack([slot_sum(jnp.where(known, coupling * gather(velocity[:, d], geometry), 0.0))
-                       for d in range(dim)], axis=-1)
+    given = weighted_neighbor_sum(velocity, geometry, jnp.where(~solid_j & moving_j, coupling, 0.0))
     rhs = jnp.where(is_solid[:, None], u_rows + given, 0.0)
 
     def operator(v):
