@@ -269,7 +269,7 @@ def _slot_sum_by_columns_jvp(primals, tangents):
     return _column_sum(x), x_dot @ jnp.ones((x_dot.shape[1],), x_dot.dtype)
 
 
-def slot_sum(x: jax.Array) -> jax.Array:
+def slot_sum(x: jax.Array, read_by_neighbours: bool = False) -> jax.Array:
     """``Σ_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]``.
 
     On the CPU the slots are added column by column (:func:`_column_sum`), which XLA fuses into
@@ -278,10 +278,16 @@ def slot_sum(x: jax.Array) -> jax.Array:
     pressure operator's product with a vector in a loop; the 3,032-particle dam-break step fell
     from 9.1 to 7.8 ms). Other backends use ``jnp.sum``. The sum is exact up to the order of the
     additions.
+
+    ``read_by_neighbours=True`` where the neighbours gather the sum before anything is written to
+    memory (inside one sweep of an iterative pair solve): the column additions are cheap elementwise
+    operations, so XLA:CPU fuses them into the consumer's gather and recomputes a neighbour's whole
+    row sum for every slot that reads it. ``jnp.sum``, a library reduction, is written out once
+    (the pairwise friction step at 3,032 particles: 96 ms by columns, 45 ms this way).
     """
     if x.shape[1] == 0:
         return jnp.zeros(x.shape[:1], x.dtype)
-    if jax.default_backend() != "cpu":
+    if read_by_neighbours or jax.default_backend() != "cpu":
         return jnp.sum(x, axis=1)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         return _column_sum(x)

@@ -292,7 +292,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
     note_traced("friction")
     rows = geometry.idx.shape[0]
     n = velocity.shape[0]
-    s_own = slot_sum(w_contact)
+    s_own = slot_sum(w_contact, read_by_neighbours=True)
     s_all = jnp.concatenate([s_own, jnp.zeros((n - rows,), s_own.dtype)])
     s_j = gather(s_all, geometry)
     step_weight = relaxation * w_contact / jnp.where(s_own[:, None] + s_j > 0, s_own[:, None] + s_j, 1.0)
@@ -309,7 +309,7 @@ def pairwise_friction(velocity, solid, static, geometry: PairGeometry, w_contact
     def projected_step(impulse):
         slip = []
         for d in range(dim):
-            delta = slot_sum(impulse[d])
+            delta = slot_sum(impulse[d], read_by_neighbours=True)  # gathered just below, for every pair
             v_j = jnp.where(moves_j, gather(velocity[:, d] + jnp.concatenate([delta, padding]), geometry), 0.0)
             slip.append((u_rows[:, d] + delta)[:, None] - v_j)
         normal_part = sum(slip[d] * unit[d] for d in range(dim))
