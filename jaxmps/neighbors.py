@@ -269,7 +269,7 @@ def _slot_sum_by_columns_jvp(primals, tangents):
     return _column_sum(x), x_dot @ jnp.ones((x_dot.shape[1],), x_dot.dtype)
 
 
-def slot_sum(x: jax.Array, read_by_neighbours: bool = False) -> jax.Array:
+def slot_sum(x: jax.Array, *, read_by_neighbours: bool = False) -> jax.Array:
     """``Σ_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]``.
 
     On the CPU the slots are added column by column (:func:`_column_sum`), which XLA fuses into
@@ -283,7 +283,8 @@ def slot_sum(x: jax.Array, read_by_neighbours: bool = False) -> jax.Array:
     memory (inside one sweep of an iterative pair solve): the column additions are cheap elementwise
     operations, so XLA:CPU fuses them into the consumer's gather and recomputes a neighbour's whole
     row sum for every slot that reads it. ``jnp.sum``, a library reduction, is written out once
-    (the pairwise friction step at 3,032 particles: 96 ms by columns, 45 ms this way).
+    (the pairwise friction step at 3,032 particles, 10 steps from rest: 78 ms by columns, 34 ms this
+    way).
     """
     if x.shape[1] == 0:
         return jnp.zeros(x.shape[:1], x.dtype)
