@@ -295,9 +295,10 @@ def slot_sum(x: jax.Array, *, read_by_neighbours: bool = False) -> jax.Array:
     return _slot_sum_by_columns(x)
 
 
-def slot_min(x: jax.Array) -> jax.Array:
-    """``min_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]`` (see :func:`slot_sum`)."""
-    if jax.default_backend() != "cpu" or x.shape[1] == 0:
+def slot_min(x: jax.Array, *, read_by_neighbours: bool = False) -> jax.Array:
+    """``min_k x[i, k]`` over the neighbour slots of a ``[rows, k]`` array → ``[rows]`` (see :func:`slot_sum`,
+    also for ``read_by_neighbours``)."""
+    if read_by_neighbours or jax.default_backend() != "cpu" or x.shape[1] == 0:
         return jnp.min(x, axis=1)
     return _column_reduce(x, jnp.minimum)
 

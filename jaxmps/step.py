@@ -269,7 +269,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         # 4. projection
         with jax.named_scope("projection"):
             p_full = _pad_rows(p, n)
-            p_min = neighborhood_min(p_full, geometry, w_gradient)
+            p_min = neighborhood_min(p_full, geometry, w_gradient, read_by_neighbours=spec.gradient == "cmps")
             if spec.gradient == "cmps":
                 grad_p = symmetric_gradient(p_full, geometry, w_gradient, spec.n0_gradient, _pad_rows(p_min, n))
             else:

@@ -120,6 +120,7 @@ def test_slot_sum_and_min_equal_numpy_with_both_derivatives(k, seed):
     np.testing.assert_allclose(slot_sum(x, read_by_neighbours=True), np.asarray(x, np.float64).sum(1), rtol=1e-5,
                                atol=1e-5)
     np.testing.assert_array_equal(slot_min(x), np.asarray(x).min(1))
+    np.testing.assert_array_equal(slot_min(x, read_by_neighbours=True), np.asarray(x).min(1))
     counts = jnp.asarray(rng.integers(0, 2, (7, k)), jnp.int32)
     np.testing.assert_array_equal(slot_sum(counts), np.asarray(counts).sum(1))
     _, tangent = jax.jvp(slot_sum, (x,), (t,))
