@@ -80,6 +80,27 @@ def test_spec_rejects_bad_choices():
         SolverSpec(dim=2, l0=0.01, domain_lo=(0, 0), domain_hi=(1, 1), virtual_pressure="extrapolated")
 
 
+@pytest.mark.parametrize("name, value, match", [
+    ("friction_sweeps", 60.0, r"friction_sweeps=60.0: must be an integer.*friction_sweeps=60"),
+    ("cg_max_iter", 2.5, r"cg_max_iter=2.5: must be an integer"),
+    ("friction_sweeps", True, r"friction_sweeps=True: must be an integer"),
+    ("viscosity", "false", r"viscosity='false': must be True or False"),
+    ("gradient_correction", 0, r"gradient_correction=0: must be True or False"),
+    ("gradient", 1, r"gradient=1: must be one of the option names"),
+    ("cg_tol", "1e-5", r"cg_tol='1e-5': must be a real number"),
+])
+def test_spec_rejects_values_of_the_wrong_type(name, value, match):
+    """A float count would fail inside tracing (``fori_loop`` bounds), a string switch would be truthy."""
+    with pytest.raises(ValueError, match=match):
+        jaxmps.build_scene("repose", l0=0.02, **{name: value})
+
+
+def test_spec_takes_numpy_integers_as_python_ints():
+    scene = jaxmps.build_scene("repose", l0=0.02, friction_sweeps=np.int64(12), viscosity=np.bool_(False))
+    assert type(scene.spec.friction_sweeps) is int and scene.spec.friction_sweeps == 12
+    assert scene.spec.viscosity is False
+
+
 @settings(max_examples=25, deadline=None)
 @given(width=st.one_of(st.floats(-1, 0), st.just(float("nan")), st.just(0.0), st.floats(1e-5, 1e-3)),
        l0=st.sampled_from([0.01, 0.02]))
