@@ -182,21 +182,24 @@ HELD_PILE_DT_SCALES = (1.0, 1.0 + 1e-5, 1.0 - 1e-5)
 
 @pytest.fixture(scope="module")
 def held_piles(settled_heap):
-    """The heap settled for 1 s, then held for 1 s more, in three runs that differ only by dt x (1, 1 ± 1e-5).
+    """The heap run until it has settled, then held for 1 s more, in three runs that differ only by
+    dt x (1, 1 ± 1e-5).
 
-    Which single particle slips in the held second is chaotic: four such runs on the code before the
-    neighbour-slot sums were reordered gave 0.25-5.3 mm/s maxima, and five on a column-by-column
-    order 0.17-83 mm/s (a toe particle that slides off the deposit); one trajectory would pass or
-    fail the target by luck.
+    Settled is what the issue defines and :func:`jaxmps.observables.settled_stop` detects: the largest
+    particle speed has stayed below 1 mm/s for 0.1 s. A fixed settling time is not that: at t = 1 s one
+    of these runs had been quiet for a single frame and its last particles were still coming to rest
+    (5.3 mm/s at 0.95 s, then 1.7 mm/s in the first frame of the held second). The three runs settle at
+    0.99, 1.48 and 1.48 s.
     """
     import dataclasses
 
-    base, first = settled_heap
+    base, _ = settled_heap
     solid = np.asarray(base.state.kind) == jaxmps.SOLID
     runs = []
     for scale in HELD_PILE_DT_SCALES:
         scene = dataclasses.replace(base, params=base.params.replace(dt=base.params.dt * scale))
-        settled = first if scale == 1.0 else simulate(scene, t_end=1.0, frame_dt=0.05, progress=False)
+        settled = simulate(scene, t_end=3.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
+        assert settled.stopped_early, f"dt x {scale}: the heap did not settle within 3 s"
         held = simulate(dataclasses.replace(scene, state=settled.state), t_end=1.0, frame_dt=0.05, progress=False,
                         keep_frames=True)
         runs.append(dict(max_speed=np.asarray(held.diagnostics["max_speed"]),
@@ -220,12 +223,30 @@ def test_settled_piles_hold_and_nothing_tunnels(held_piles):
         assert np.all(x[:, 1] > -h) and np.all((x[:, 0] > -h) & (x[:, 0] < 0.8 + h))
 
 
-@pytest.mark.xfail(strict=True, reason="max speed over the held second 0.34, 0.23 and 1.7 mm/s in the three runs "
-                   "(target < 1 mm/s in every run): single particles at the toe slip while the bulk is at rest; "
-                   "see docs/model.md")
 def test_settled_pile_does_not_creep(held_piles):
+    """The issue's target on the scene's lattice start: after settling, max speed below 1 mm/s over a
+    further 1 s, in every run (measured 0.35, 0.19 and 0.19 mm/s; four more dt scales, 1 ± 2e-5 and
+    1 ± 3e-5, gave 0.17-0.26 mm/s). Perturbed starts do not meet it: the next test."""
     top = [float(run["max_speed"].max()) for run in held_piles]
     assert max(top) < 1e-3, f"max speeds {top} m/s"
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="from starts perturbed by up to 0.05 l0 (perturbed_positions(scene, 3, 0.05, "
+                   "seed=5)) the heap settles at 1.98 s and then moves at up to 1.36 mm/s in the held second; the "
+                   "other two members never settle within 3 s (still above 1 mm/s); see docs/model.md")
+def test_settled_pile_from_a_perturbed_start_does_not_creep(settled_heap):
+    import dataclasses
+
+    from jaxmps.calibrate import perturbed_positions
+
+    base, _ = settled_heap
+    start = perturbed_positions(base, 3, 0.05, seed=5)[0]
+    scene = dataclasses.replace(base, state=base.state.replace(position=start))
+    settled = simulate(scene, t_end=3.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
+    assert settled.stopped_early, "the heap did not settle within 3 s"
+    held = simulate(dataclasses.replace(scene, state=settled.state), t_end=1.0, frame_dt=0.05, progress=False)
+    top = float(np.asarray(held.diagnostics["max_speed"]).max())
+    assert top < 1e-3, f"max speed {top} m/s in the held second"
 
 
 @pytest.mark.parametrize("stage", ["implicit", "pairwise", "viscoplastic"])
