@@ -292,8 +292,9 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             with jax.named_scope("friction"):
                 solid = kind_all == SOLID
                 budget = params.mu * normal_force(full_r_star, p, solid, params, rows) * dt / particle_mass(spec, rho)
+                # warm start: the change back to the velocity at the start of the step, exact where at rest
                 du = implicit_friction(_pad_rows(velocity, n), solid, geometry, w_lap, budget,
-                                       spec.friction_sweeps)
+                                       spec.friction_sweeps, initial=state.velocity[:rows] - velocity)
                 velocity = velocity + du
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "viscoplastic":

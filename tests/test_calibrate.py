@@ -84,7 +84,10 @@ def test_solid_rollout_gradient_matches_finite_differences_float64():
         objective = make_objective(scene, ["mu"], ["runout_m", "final_height_m"], 0.1, members=2)
         for mu in (0.3, 0.5, 0.7):
             _, jac, _ = objective.jacobian(np.array([mu]))
-            fd = _central_difference(objective, mu)
+            # 1e-6 of μ: with the warm-started friction sweeps, steps of 1e-4 and 1e-5 straddle a jump at
+            # μ = 0.7 (final height slope 0.0014 and -0.024), while 1e-6 and 1e-7 agree with each other
+            # and with the rollout derivative to five digits (0.00425812 against 0.00425825)
+            fd = _central_difference(objective, mu, h=1e-6)
             np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, atol=1e-3 * np.abs(fd).max(), err_msg=f"mu={mu}")
 
 
@@ -166,8 +169,10 @@ def test_cli_calibrate_writes_report(tmp_path, capsys):
 
 def test_secant_jacobian_recovers_mu_without_differentiating(target_runout):
     """jacobian='secant': derivative-free Gauss-Newton (forward difference, then Broyden updates)."""
+    # tol: calibrate's default, 0.5 mm of run-out. At 0.1 mm (0.01) the fit reaches μ = 0.3502 and stops at
+    # the run-out's jitter there (0.3 mm between μ = 0.3502 and 0.3505 at this 2 cm spacing, 2 members).
     result = calibrate("granular-collapse", {"runout_m": target_runout}, ["mu"], t_end=T_END, members=2, mu=0.7,
-                       tol=0.01, jacobian="secant", progress=False, **SMALL)
+                       tol=0.05, jacobian="secant", progress=False, **SMALL)
     assert result.converged and result.iterations <= 20
     assert abs(result.fitted["mu"] - 0.35) < 0.03 * 0.35
     assert result.history[0]["jacobian"] == "finite difference"

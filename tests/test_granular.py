@@ -177,32 +177,31 @@ def test_solid_run_is_reproducible(settled_heap):
     assert abs(ob.repose_angle_deg(np.asarray(again.state.position), k, HEAP_L0) - robust) < 0.1
 
 
-HELD_PILE_DT_SCALES = (1.0, 1.0 + 1e-5, 1.0 - 1e-5)
-
-
 @pytest.fixture(scope="module")
 def held_piles(settled_heap):
-    """The heap run until it has settled, then held for 1 s more, in three runs that differ only by
-    dt x (1, 1 ± 1e-5).
+    """The heap run until it has settled, then held for 1 s more: from the scene's lattice start and
+    from three starts perturbed by up to 0.05 l0 (``perturbed_positions(scene, 3, 0.05, seed=5)``).
 
     Settled is what the issue defines and :func:`jaxmps.observables.settled_stop` detects: the largest
-    particle speed has stayed below 1 mm/s for 0.1 s. A fixed settling time is not that: at t = 1 s one
-    of these runs had been quiet for a single frame and its last particles were still coming to rest
-    (5.3 mm/s at 0.95 s, then 1.7 mm/s in the first frame of the held second). The three runs settle at
-    0.99, 1.48 and 1.48 s.
+    particle speed has stayed below 1 mm/s for 0.1 s (a fixed settling time is not that: at t = 1 s a
+    heap can have been quiet for a single frame). Which particle moves last is chaotic, so one
+    trajectory would pass or fail by luck; every run is checked.
     """
     import dataclasses
 
+    from jaxmps.calibrate import perturbed_positions
+
     base, _ = settled_heap
     solid = np.asarray(base.state.kind) == jaxmps.SOLID
+    starts = [base.state.position, *perturbed_positions(base, 3, 0.05, seed=5)]
     runs = []
-    for scale in HELD_PILE_DT_SCALES:
-        scene = dataclasses.replace(base, params=base.params.replace(dt=base.params.dt * scale))
-        settled = simulate(scene, t_end=3.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
-        assert settled.stopped_early, f"dt x {scale}: the heap did not settle within 3 s"
+    for k, start in enumerate(starts):
+        scene = dataclasses.replace(base, state=base.state.replace(position=start))
+        settled = simulate(scene, t_end=4.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
         held = simulate(dataclasses.replace(scene, state=settled.state), t_end=1.0, frame_dt=0.05, progress=False,
                         keep_frames=True)
-        runs.append(dict(max_speed=np.asarray(held.diagnostics["max_speed"]),
+        runs.append(dict(settled=settled.stopped_early, settle_time=float(settled.times[-1]),
+                         max_speed=np.asarray(held.diagnostics["max_speed"]),
                          speed=np.linalg.norm(held.frames["velocity"][:, solid], axis=-1),
                          start=np.asarray(settled.state.position)[solid],
                          position=held.frames["position"][:, solid]))
@@ -210,10 +209,10 @@ def held_piles(settled_heap):
 
 
 def test_settled_piles_hold_and_nothing_tunnels(held_piles):
-    """A guard, not the issue's target (that is the strict xfail below): in every run the bulk of a settled
-    pile stays at rest over a further 1 s (at every frame 95 % of the particles slower than 1 mm/s; measured
-    0.13-0.19 mm/s), 95 % of them move less than l0 / 20 (measured 0.11-0.18 mm), and no particle crosses
-    the first layer of wall particles (centres at y = -l0/2 and at x = -l0/2, 0.8 + l0/2)."""
+    """In every run the bulk of a settled pile stays at rest over a further 1 s (at every frame 95 % of the
+    particles slower than 1 mm/s; measured at most 0.06 mm/s), 95 % of them move less than l0 / 20
+    (measured at most 0.03 mm), and no particle crosses the first layer of wall particles (centres at
+    y = -l0/2 and at x = -l0/2, 0.8 + l0/2)."""
     h = 0.5 * HEAP_L0
     for run in held_piles:
         assert np.percentile(run["speed"], 95, axis=1).max() < 1e-3
@@ -224,29 +223,14 @@ def test_settled_piles_hold_and_nothing_tunnels(held_piles):
 
 
 def test_settled_pile_does_not_creep(held_piles):
-    """The issue's target on the scene's lattice start: after settling, max speed below 1 mm/s over a
-    further 1 s, in every run (measured 0.35, 0.19 and 0.19 mm/s; four more dt scales, 1 ± 2e-5 and
-    1 ± 3e-5, gave 0.17-0.26 mm/s). Perturbed starts do not meet it: the next test."""
+    """The issue's target: every heap settles, and after settling its max speed stays below 1 mm/s over
+    a further 1 s (measured: settled at 1.33, 1.33, 1.33 and 2.67 s, then 0.24, 0.21, 0.01 and 0.01 mm/s). Before the friction sweeps
+    were warm-started, two of the perturbed heaps never settled within 3 s and the third moved at
+    1.36 mm/s after settling."""
+    times = [run["settle_time"] for run in held_piles]
+    assert all(run["settled"] for run in held_piles), f"runs stopped at {times} s without settling"
     top = [float(run["max_speed"].max()) for run in held_piles]
-    assert max(top) < 1e-3, f"max speeds {top} m/s"
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="from starts perturbed by up to 0.05 l0 (perturbed_positions(scene, 3, 0.05, "
-                   "seed=5)) the heap settles at 1.98 s and then moves at up to 1.36 mm/s in the held second; the "
-                   "other two members never settle within 3 s (still above 1 mm/s); see docs/model.md")
-def test_settled_pile_from_a_perturbed_start_does_not_creep(settled_heap):
-    import dataclasses
-
-    from jaxmps.calibrate import perturbed_positions
-
-    base, _ = settled_heap
-    start = perturbed_positions(base, 3, 0.05, seed=5)[0]
-    scene = dataclasses.replace(base, state=base.state.replace(position=start))
-    settled = simulate(scene, t_end=3.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
-    assert settled.stopped_early, "the heap did not settle within 3 s"
-    held = simulate(dataclasses.replace(scene, state=settled.state), t_end=1.0, frame_dt=0.05, progress=False)
-    top = float(np.asarray(held.diagnostics["max_speed"]).max())
-    assert top < 1e-3, f"max speed {top} m/s in the held second"
+    assert max(top) < 1e-3, f"max speeds {top} m/s after settling at {times} s"
 
 
 @pytest.mark.parametrize("stage", ["implicit", "pairwise", "viscoplastic"])

@@ -187,7 +187,7 @@ def _clip_to_ball(impulse, radius):
 
 
 def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budget, sweeps: int,
-                      relaxation: float = 0.7) -> jax.Array:
+                      relaxation: float = 0.7, initial=None) -> jax.Array:
     """Static friction solved implicitly: the velocity change ``[rows, dim]`` it imposes this step.
 
     The static-friction condition of the paper's model, imposed on the velocities that gravity
@@ -201,11 +201,21 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
         ū_i = Σ_j w_ij (u_j + Δu_j) / Σ_j w_ij,
         Δu_i ← Proj_{|·| ≤ budget_i}(Δu_i + ω (ū_i - u_i - Δu_i)).
 
-    At the first sweep the increment points along the paper's e_i (the weighted relative
+    Started from zero, the first sweep points along the paper's e_i (the weighted relative
     velocity); at the fixed point friction never reverses the relative motion it opposes, and a
     region whose budget suffices moves rigidly with what holds it (a wall: at rest). The
     iteration count is static, so the solve is an ordinary differentiable loop; the projection is
     Lipschitz and has finite derivatives everywhere.
+
+    The sweeps spread a correction by about one neighbourhood each, so a deep body at rest is far
+    from converged after a fixed count: started from zero, the 30 default sweeps left settled heaps
+    slipping at the residual (of six μ = 0.4 heaps, two never came to rest within 3 s and a third
+    moved at 1.4 mm/s after settling; ``tests/test_granular.py::test_settled_pile_does_not_creep``).
+    ``initial`` starts them instead from a guess, clipped onto the budgets; the step passes
+    ``u^k - u``, the change that returns each particle to its velocity at the start of the step
+    (a warm start, as contact solvers start from the last step's impulses). Where a body is at rest
+    that is the solution, and elsewhere a guess of the same size as the answer; the fixed point the
+    sweeps iterate towards is the same.
 
     Args:
         velocity: ``[n, dim]`` velocities after the pressure projection (walls and dummies 0).
@@ -215,6 +225,7 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
         budget: ``[rows]`` largest velocity change friction supplies this step (m/s).
         sweeps: number of projected Jacobi iterations (static).
         relaxation: Jacobi relaxation ω in (0, 1]; below 1 damps the sign-alternating mode.
+        initial: optional ``[rows, dim]`` starting guess of the velocity change (default zero).
     """
     note_traced("friction")
     rows = geometry.idx.shape[0]
@@ -230,7 +241,8 @@ def implicit_friction(velocity, solid, geometry: PairGeometry, w_laplacian, budg
         mean = weighted_neighbor_sum(full, geometry, w_laplacian) * inv_wsum[:, None]
         return _clip_to_ball(delta + relaxation * (mean - u_rows - delta), radius)
 
-    return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros_like(u_rows))
+    start = jnp.zeros_like(u_rows) if initial is None else _clip_to_ball(initial, radius)
+    return jax.lax.fori_loop(0, sweeps, sweep, start)
 
 
 def contact_crossing_constant(dim: int, re: float) -> float:
