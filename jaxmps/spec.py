@@ -24,40 +24,29 @@ VIRTUAL_PRESSURES = ("zero", "ghost")
 CG_PRECONDITIONERS = ("auto", "jacobi", "multigrid")
 
 
-_INTEGER_FIELDS = ("dim", "cg_max_iter", "friction_sweeps", "plastic_max_iter", "n_dummy")
-_BOOL_FIELDS = ("gradient_correction", "clamp_negative_pressure", "viscosity", "stacking_includes_self",
-                "has_fluid", "has_solid")
-_STRING_FIELDS = ("pressure_source", "gradient", "free_surface", "virtual_pressure", "cg_preconditioner", "friction",
-                  "friction_stage")
-
-
 def _check_field_types(spec, fail):
-    """Counts must be integers, switches booleans and choices strings: a ``friction_sweeps=60.0`` or a
-    ``viscosity="false"`` would otherwise fail deep inside tracing, or silently mean something else."""
-    defaults = {f.name: f.default for f in dataclasses.fields(spec)}
-    for name in _INTEGER_FIELDS:
-        value = getattr(spec, name)
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-            example = round(value) if isinstance(value, numbers.Real) and math.isfinite(value) else defaults[name]
-            fail(name, value, f"must be an integer (a count), e.g. {name}={example}")
-        object.__setattr__(spec, name, int(value))  # a NumPy integer becomes a Python int (hash, loop bounds)
-    for name in _BOOL_FIELDS:
-        value = getattr(spec, name)
-        if not isinstance(value, (bool, np.bool_)):
-            fail(name, value, "must be True or False")
-        object.__setattr__(spec, name, bool(value))
-    for name in _STRING_FIELDS:
-        value = getattr(spec, name)
-        if not isinstance(value, str):
-            fail(name, value, "must be one of the option names (a string)")
+    """Counts must be integers, switches booleans, choices strings and the rest real numbers, as the
+    fields are annotated: a ``friction_sweeps=60.0`` or a ``viscosity="false"`` would otherwise fail
+    deep inside tracing, or silently mean something else. NumPy integers and booleans become Python
+    ones (hashing, loop bounds)."""
     for field in dataclasses.fields(spec):
-        value = getattr(spec, field.name)
-        if field.name in _INTEGER_FIELDS + _BOOL_FIELDS + _STRING_FIELDS or field.name in ("domain_lo", "domain_hi"):
-            continue
-        if value is None and field.name == "cg_tangent_tol":
-            continue
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            fail(field.name, value, "must be a real number")
+        name, kind, value = field.name, str(field.type), getattr(spec, field.name)
+        if kind == "int":
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                example = round(value) if isinstance(value, numbers.Real) and math.isfinite(value) else field.default
+                fail(name, value, f"must be an integer (a count), e.g. {name}={example}")
+            object.__setattr__(spec, name, int(value))
+        elif kind == "bool":
+            if not isinstance(value, (bool, np.bool_)):
+                fail(name, value, "must be True or False")
+            object.__setattr__(spec, name, bool(value))
+        elif kind == "str":
+            if not isinstance(value, str):
+                fail(name, value, "must be one of the option names (a string)")
+        elif kind in ("float", "float | None"):
+            if (value is not None or kind == "float") and (isinstance(value, bool)
+                                                           or not isinstance(value, numbers.Real)):
+                fail(name, value, "must be a real number")
 
 
 @dataclasses.dataclass(frozen=True)
