@@ -195,7 +195,7 @@ def held_piles(settled_heap):
     solid = np.asarray(base.state.kind) == jaxmps.SOLID
     starts = [base.state.position, *perturbed_positions(base, 3, 0.05, seed=5)]
     runs = []
-    for k, start in enumerate(starts):
+    for start in starts:
         scene = dataclasses.replace(base, state=base.state.replace(position=start))
         settled = simulate(scene, t_end=4.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
         held = simulate(dataclasses.replace(scene, state=settled.state), t_end=1.0, frame_dt=0.05, progress=False,
@@ -224,9 +224,9 @@ def test_settled_piles_hold_and_nothing_tunnels(held_piles):
 
 def test_settled_pile_does_not_creep(held_piles):
     """The issue's target: every heap settles, and after settling its max speed stays below 1 mm/s over
-    a further 1 s (measured: settled at 1.33, 1.33, 1.33 and 2.67 s, then 0.24, 0.21, 0.01 and 0.01 mm/s). Before the friction sweeps
-    were warm-started, two of the perturbed heaps never settled within 3 s and the third moved at
-    1.36 mm/s after settling."""
+    a further 1 s (measured: settled at 1.33, 1.33, 1.33 and 2.67 s, then 0.24, 0.21, 0.01 and
+    0.01 mm/s). Before the friction sweeps were warm-started, two of the perturbed heaps never settled
+    within 3 s and the third moved at 1.36 mm/s after settling."""
     times = [run["settle_time"] for run in held_piles]
     assert all(run["settled"] for run in held_piles), f"runs stopped at {times} s without settling"
     top = [float(run["max_speed"].max()) for run in held_piles]
