@@ -129,7 +129,7 @@ def divergence(vectors: jax.Array, geometry: PairGeometry, w: jax.Array, n0: flo
     return (dim / n0) * slot_sum(proj * _inverse_square(geometry, w))
 
 
-def neighborhood_min(values: jax.Array, geometry: PairGeometry, w: jax.Array,
+def neighborhood_min(values: jax.Array, geometry: PairGeometry, w: jax.Array, *,
                      read_by_neighbours: bool = False) -> jax.Array:
     """``φ̂_i = min(φ_i, min_{j: w_ij>0} φ_j)`` → ``[n]`` (``read_by_neighbours``: see
     :func:`jaxmps.neighbors.slot_sum`; the symmetric gradient gathers the neighbours' minima)."""

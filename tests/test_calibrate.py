@@ -169,8 +169,9 @@ def test_cli_calibrate_writes_report(tmp_path, capsys):
 
 def test_secant_jacobian_recovers_mu_without_differentiating(target_runout):
     """jacobian='secant': derivative-free Gauss-Newton (forward difference, then Broyden updates)."""
-    # tol: calibrate's default, 0.5 mm of run-out. At 0.1 mm (0.01) the fit reaches μ = 0.3502 and stops at
-    # the run-out's jitter there (0.3 mm between μ = 0.3502 and 0.3505 at this 2 cm spacing, 2 members).
+    # tol: calibrate's default, 0.5 mm of run-out. At 0.1 mm (0.01) the fit reaches the same μ = 0.35017 in
+    # 6 iterations but is not flagged converged: the run-out jitters by 0.3 mm there (between μ = 0.3502
+    # and 0.3505 at this 2 cm spacing; also with 4 members, which reach μ = 0.34994 unflagged).
     result = calibrate("granular-collapse", {"runout_m": target_runout}, ["mu"], t_end=T_END, members=2, mu=0.7,
                        tol=0.05, jacobian="secant", progress=False, **SMALL)
     assert result.converged and result.iterations <= 20
