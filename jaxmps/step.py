@@ -6,10 +6,15 @@ a fluid scene never traces friction and a solid scene never traces viscosity.
 
 Order of operations (Koshizuka & Oka 1996, §3):
 
-1. explicit: ``u* = u + dt (g + ν∇²u [fluid] + a_friction [solid])``, ``r* = r + dt u*``;
+1. explicit: ``u* = u + dt (g + a_friction [solid, explicit stage])``, ``r* = r + dt u*``;
 2. collision of too-close pairs at ``r*``;
-3. number density ``n*`` at ``r*``, free surface, pressure equation, CG solve;
-4. projection: ``u = u* - dt/ρ ∇P``, ``r = r* - dt² /ρ ∇P``;
+3. viscosity [fluid]: ``u* += dt ν∇²u``, the Laplacian of the velocities at the start of the
+   step taken over the neighbourhoods at ``r*`` (the pressure equation's own Laplacian weights,
+   so a fluid step builds one set of Laplacian weights, not two; the viscous displacement
+   ``dt² ν∇²u`` joins the projection's in step 4). Still explicit and still before the pressure
+   solve, so the pressure removes the divergence viscosity adds;
+4. number density ``n*`` at ``r*``, free surface, pressure equation, CG solve;
+   projection: ``u = u* - dt/ρ ∇P``, ``r = r* + dt² ν∇²u - dt² /ρ ∇P``;
 5. escape: a moving particle that ends the step outside the domain box leaves the
    simulation. It is parked ``far`` (beyond every radius) outside the face it
    crossed and frozen there; a particle outside the box is never moved and never
@@ -172,16 +177,10 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         return pairwise_friction(velocity, solid, static, geometry, w_contact, capacity, spec.friction_sweeps)
 
     def explicit_acceleration(state, kind_all, geometry, carries_pressure_j, params, rows):
-        kind = kind_all[:rows]
+        """Gravity plus the paper's explicit friction (``friction_stage="explicit"``) → ``[rows, dim]``."""
         acc = jnp.broadcast_to(params.gravity, (rows, spec.dim))
-        needs_lap = spec.viscosity or (spec.friction != "none" and spec.friction_stage == "explicit")
-        if needs_lap:
-            w_lap = pair_weights(geometry, r_laplacian, carries_pressure_j)
-        if spec.viscosity:
-            with jax.named_scope("viscosity"):
-                visc = viscous_acceleration(state.velocity, geometry, w_lap, params.nu, n0_lap, lam)
-                acc = acc + jnp.where((kind == FLUID)[:, None], visc, 0.0)
         if spec.friction != "none" and spec.friction_stage == "explicit":
+            w_lap = pair_weights(geometry, r_laplacian, carries_pressure_j)
             acc = acc + friction(state.velocity, state.position, state.pressure[:rows], kind_all, geometry, w_lap,
                                  params, rows)
         return acc
@@ -207,7 +206,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             # Density deviation at the start of the step (Tanaka & Masunaga 2010): n* would count the
             # divergence of u* a second time.
             n_start = number_density(pair_weights(geometry0, r_density))
-        if spec.viscosity or (spec.friction != "none" and spec.friction_stage == "explicit"):
+        if spec.friction != "none" and spec.friction_stage == "explicit":
             carries_j0 = carries_pressure.at[geometry0.idx].get(mode="promise_in_bounds")
             acc = explicit_acceleration(state, kind_all, geometry0, carries_j0, params, rows)
         else:
@@ -242,11 +241,16 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 surface = surface & ~moving
             unknown = carries_pressure[:rows] & ~surface
             w_gradient = pair_weights(geometry, r_gradient, carries_j)
+            w_lap = pair_weights(geometry, r_laplacian, carries_j)
+            if spec.viscosity:
+                with jax.named_scope("viscosity"):
+                    visc = viscous_acceleration(state.velocity, geometry, w_lap, params.nu, n0_lap, lam)
+                    du_viscous = jnp.where((kind == FLUID)[:, None], dt * visc, 0.0)
+                    u_star = u_star + du_viscous
             div_u = (divergence(_pad_rows(u_star, n), geometry, w_gradient, spec.n0_gradient)
                      if spec.pressure_source == "mixed" else None)
             n_source = n_start if spec.pressure_source == "mixed" else n_star
             b = jnp.where(unknown, pressure_lib.source_term(spec, rho, dt, n_source, div_u), 0.0)
-            w_lap = pair_weights(geometry, r_laplacian, carries_j)
             missing = None
             if spec.free_surface == "virtual":
                 # Deficit below the surface threshold: a continuous function of the neighbourhood, zero
@@ -279,7 +283,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 grad_p = jnp.einsum("nde,ne->nd", correction, grad_p)
             u_corr = jnp.where(moving[:, None], -dt / rho * grad_p, 0.0)
             velocity = u_star + u_corr
-            position = r_star + dt * u_corr
+            position = r_star + dt * (u_corr + du_viscous) if spec.viscosity else r_star + dt * u_corr
 
         if spec.friction != "none" and spec.friction_stage == "projected":
             # Static friction against this step's sliding: applied to the projected velocities, so it can

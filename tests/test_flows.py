@@ -1,5 +1,8 @@
 """Validation of whole flows at coarse resolution (the paper-resolution versions are benchmarks)."""
 
+import dataclasses
+
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -114,6 +117,36 @@ def test_still_water_with_ghost_virtual_pressure_has_hydrostatic_bottom_pressure
                                 scene.spec.l0, 0.2, float(scene.params.rho), 9.81)
     assert abs(ratio.mean() - 1.0) < 0.03, f"mean bottom pressure {ratio.mean():.4f} rho g (H - y)"
     assert ratio.std() < 0.02, f"bottom pressure std over time {ratio.std():.4f}"
+
+
+def test_viscous_shear_layer_decays_like_its_analytic_modes():
+    """A horizontal shear flow ``u_x(y)`` in a layer on a no-slip floor under a free surface is an exact
+    Navier-Stokes solution (no advection, no pressure) whose modes ``sin(k_m y)``, ``k_m = (2m+1)π/(2H)``,
+    decay independently as ``exp(-ν k_m² t)``. Two modes, mid-tank, before the end walls are felt (they act
+    through long surface waves at ``sqrt(gH)`` ≈ 1.4 m/s, which need 0.35 s to reach the middle).
+
+    Measured (l0 = 1 cm): RMS error 0.07-0.09 U at t = 0.1 and 0.2 s (0.05-0.06 U at l0 = 5 mm); with ν off
+    by a factor 0.7 or 1.4 the error is 0.20-0.30 U.
+    """
+    depth, width, l0, nu, amplitude = 0.2, 1.0, 0.01, 1e-2, 0.1
+    scene = jaxmps.build_scene("hydrostatic", l0=l0, width=width, height=depth, nu=nu, dt=5e-4)
+    fluid = np.asarray(scene.state.kind) == jaxmps.FLUID
+    k1 = np.pi / (2 * depth)
+
+    def profile(y, t):
+        return amplitude * (np.exp(-nu * k1**2 * t) * np.sin(k1 * y) - 3 * np.exp(-9 * nu * k1**2 * t) * np.sin(3 * k1 * y))
+
+    position = np.asarray(scene.state.position)
+    velocity = np.zeros_like(position)
+    velocity[fluid, 0] = profile(position[fluid, 1], 0.0)  # zero net flux: 2H/π (1 - 3/3)
+    scene = dataclasses.replace(scene, state=scene.state.replace(velocity=jnp.asarray(velocity)))
+    result = simulate(scene, t_end=0.2, frame_dt=0.1, progress=False)
+    for frame, t in enumerate(np.asarray(result.times)):
+        x, u = result.frames["position"][frame], result.frames["velocity"][frame]
+        middle = fluid & (np.abs(x[:, 0] - width / 2) < 0.25)
+        want = profile(x[middle, 1], t)
+        error = np.sqrt(np.mean((u[middle, 0] - want) ** 2)) / amplitude
+        assert error < 0.12, f"t = {t:.2f} s: RMS error {error:.3f} U (profile RMS {np.sqrt(np.mean(want**2)) / amplitude:.2f} U)"
 
 
 def test_coarse_dam_break_front_follows_koshizuka_oka():
