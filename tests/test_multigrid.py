@@ -113,15 +113,20 @@ def test_multigrid_cg_reaches_the_jacobi_solution_in_fewer_iterations(dtype, tol
 
 
 def test_dam_break_with_multigrid_follows_the_jacobi_run(x64):
-    """The preconditioner changes how fast CG converges, not the flow (to the CG tolerance)."""
+    """The preconditioner changes how fast CG converges, not the flow (to the CG tolerance).
+
+    Over the first 0.05 s (61 steps), before the flow amplifies differences: measured, the two runs are
+    2.5e-13 m apart at step 60; from step 70 on any difference grows ~10x per 10 steps (1e-12 m at 80,
+    1e-9 m at 100, 1.5e-8 to 4e-7 m at 120 depending on round-off elsewhere in the step), so a
+    comparison at 0.1 s measured that growth rather than the solve.
+    """
     finals = {}
     for pre in ("jacobi", "multigrid"):
         scene = jaxmps.build_scene("dam-break", l0=0.01, dtype=jnp.float64, cg_preconditioner=pre, cg_tol=1e-10)
-        result = simulate(scene, t_end=0.1, progress=False)
+        result = simulate(scene, t_end=0.05, progress=False)
         finals[pre] = (np.asarray(result.state.position), result)
     l0 = 0.01
-    # measured: 2.1e-8 m apart after 0.1 s (125 steps); 37 CG iterations per step against 65
-    np.testing.assert_allclose(finals["multigrid"][0], finals["jacobi"][0], rtol=0, atol=1e-5 * l0)
+    np.testing.assert_allclose(finals["multigrid"][0], finals["jacobi"][0], rtol=0, atol=1e-8 * l0)
     it_j = np.mean(finals["jacobi"][1].diagnostics["cg_iterations_mean"])
     it_m = np.mean(finals["multigrid"][1].diagnostics["cg_iterations_mean"])
     assert it_m < 0.75 * it_j, (it_m, it_j)
