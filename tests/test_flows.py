@@ -71,7 +71,7 @@ def test_still_water_stays_near_hydrostatic(still_water):
         assert np.sqrt(np.mean(speed**2)) < 0.02 * still_water["sqrt_gH"]
 
 
-@pytest.mark.xfail(strict=True, reason="bottom pressure std over time 1.1, 0.48 and 3.0 % in the three runs that "
+@pytest.mark.xfail(strict=True, reason="bottom pressure std over time 5.6, 7.3 and 4.0 % in the three runs that "
                                        "differ by dt x (1, 1 +- 1e-5) (0.5-7.6 % on earlier code; target < 2 % in "
                                        "every run): the statistics of the 400-particle column are chaotic; see "
                                        "benchmarks/README.md")
@@ -87,7 +87,7 @@ def test_still_water_keeps_every_particle_in_the_tank(still_water):
         assert pos[..., 0].min() > -half and pos[..., 0].max() < 0.2 + half and pos[..., 1].min() > -half
 
 
-@pytest.mark.xfail(strict=True, reason="mean bottom pressure 1.052, 1.054 and 0.901 rho g (H - y) in the three runs "
+@pytest.mark.xfail(strict=True, reason="mean bottom pressure 1.030, 1.009 and 0.902 rho g (H - y) in the three runs "
                                        "at l0 = 1 cm (0.90-1.06 on earlier code) "
                                        "(target within 3 % in every run): the default virtual surface puts P = 0 "
                                        "1.2 spacings above the top row (+5.6 % in a steady run), and the chaotic "
@@ -97,8 +97,8 @@ def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
     assert max(abs(m - 1.0) for m in means) < 0.03, f"mean bottom pressure {np.round(means, 4)} rho g (H - y)"
 
 
-@pytest.mark.xfail(strict=True, reason="measured max spurious speed 7.3, 8.2 and 5.1 % of sqrt(gH) in the three runs "
-                                       "at l0 = 1 cm (6-13 % on earlier code; target 1 %): "
+@pytest.mark.xfail(strict=True, reason="measured max spurious speed 9.8, 6.9 and 5.7 % of sqrt(gH) in the three runs "
+                                       "at l0 = 1 cm (5-13 % on earlier code; target 1 %): "
                                        "the square-lattice shear mode of the min-pressure gradient; see "
                                        "benchmarks/README.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):
@@ -134,7 +134,8 @@ def test_viscous_shear_layer_decays_like_its_analytic_modes():
     k1 = np.pi / (2 * depth)
 
     def profile(y, t):
-        return amplitude * (np.exp(-nu * k1**2 * t) * np.sin(k1 * y) - 3 * np.exp(-9 * nu * k1**2 * t) * np.sin(3 * k1 * y))
+        decay = np.exp(-nu * k1**2 * t)
+        return amplitude * (decay * np.sin(k1 * y) - 3 * decay**9 * np.sin(3 * k1 * y))
 
     position = np.asarray(scene.state.position)
     velocity = np.zeros_like(position)
@@ -146,7 +147,7 @@ def test_viscous_shear_layer_decays_like_its_analytic_modes():
         middle = fluid & (np.abs(x[:, 0] - width / 2) < 0.25)
         want = profile(x[middle, 1], t)
         error = np.sqrt(np.mean((u[middle, 0] - want) ** 2)) / amplitude
-        assert error < 0.12, f"t = {t:.2f} s: RMS error {error:.3f} U (profile RMS {np.sqrt(np.mean(want**2)) / amplitude:.2f} U)"
+        assert error < 0.12, f"t = {t:.2f} s: RMS error {error:.3f} U of the amplitude"
 
 
 def test_coarse_dam_break_front_follows_koshizuka_oka():
