@@ -1,7 +1,7 @@
 """Still water against the solver's options: which setting moves the bottom pressure and the spurious speed.
 
-    python benchmarks/still_water_options.py            # 15 runs, about 8 min on 2 cores
-    python benchmarks/still_water_options.py --only virtual_pressure=ghost
+    python benchmarks/still_water_options.py            # 19 runs, about 8 min on 2 cores
+    python benchmarks/still_water_options.py --only virtual_pressure=zero
 
 The test suite's column (0.2 x 0.2 m, l0 = 1 cm, 400 fluid particles), 6 s, statistics over t >= 1 s:
 mean and std over time of the lowest fluid row's pressure over rho g (H - y), max and RMS speed over
@@ -24,7 +24,8 @@ import common  # noqa: E402
 
 L0, H, WIDTH, T_END, SETTLE = 0.01, 0.2, 0.2, 6.0, 1.0
 VARIANTS = [
-    {}, {"virtual_pressure": "ghost"},
+    {}, {"virtual_pressure": "zero"}, {"shifting": 0.0}, {"shifting": 0.0, "virtual_pressure": "zero"},
+    {"shifting": 0.003}, {"shifting": 0.03}, {"shifting": 0.1},
     {"source_gamma": 0.0}, {"source_gamma": 0.003}, {"source_gamma": 0.05},
     {"dt": 5e-4}, {"cg_tol": 1e-3}, {"cg_tol": 1e-4}, {"cg_tol": 1e-8},
     {"surface_beta": 0.9}, {"collision_ratio": 0.0}, {"free_surface": "dirichlet"}, {"gradient": "cmps"},
@@ -87,7 +88,7 @@ def main():
                      f"{100 * r['spurious_rms_over_sqrt_gH']:.2f} %", f"{r['fastest_height_over_l0']:.1f}",
                      f"{r['cg_iterations_mean']:.0f}"])
     notes = (f"Still water {WIDTH} x {H} m at l0 = {L0} m ({int(H / L0)} rows), {T_END:g} s, statistics over "
-             f"t >= {SETTLE:g} s; one setting changed per row. Targets: mean within 3 %, max spurious speed < 1 % "
+             f"t >= {SETTLE:g} s; one setting changed per row (two in the row of the defaults before particle shifting). Targets: mean within 3 %, max spurious speed < 1 % "
              "of sqrt(gH). The fastest particle's height is in spacings above the floor (the top row is at 19.5).")
     common.write("still_water_options", dict(l0=L0, height=H, width=WIDTH, t_end=T_END, settle=SETTLE, runs=runs),
                  ["change from the defaults", "run", "mean p / rho g (H-y)", "std over time", "max |u| / sqrt(gH)",

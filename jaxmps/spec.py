@@ -20,7 +20,7 @@ GRADIENTS = ("min", "cmps")
 FRICTION_MODELS = ("none", "stacking", "pressure")
 FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise", "viscoplastic")
 FREE_SURFACES = ("virtual", "dirichlet")
-VIRTUAL_PRESSURES = ("zero", "ghost")
+VIRTUAL_PRESSURES = ("auto", "zero", "ghost")
 CG_PRECONDITIONERS = ("auto", "jacobi", "multigrid")
 
 
@@ -78,13 +78,14 @@ class SolverSpec:
             particles push on each other. ``"dirichlet"``: particles flagged as free
             surface get ``P = 0`` (Koshizuka & Oka 1996). Walls always keep the flag.
         virtual_pressure: the pressure of ``free_surface="virtual"``'s virtual particles:
-            ``"zero"`` (default) puts ``P = 0`` at their weighted mean height, about 1.2
-            spacings above the surface row, so still water carries about one spacing of
-            extra head (+5.6 % bottom pressure at 20 rows); ``"ghost"`` gives them the
-            pressure extrapolated linearly to zero half a spacing above the surface row
-            (:func:`jaxmps.kernels.flat_surface_ghost_table`), which fixes the hydrostatic
-            pressure (0.98) but doubles still water's spurious speed and moves the dam-break
-            front further from Koshizuka & Oka's (see ``docs/model.md``).
+            ``"zero"`` puts ``P = 0`` at their weighted mean height, about 1.2 spacings above
+            the surface row, so still water carries about one spacing of extra head (+5.6 %
+            bottom pressure at 20 rows); ``"ghost"`` gives them the pressure extrapolated
+            linearly to zero half a spacing above the surface row
+            (:func:`jaxmps.kernels.flat_surface_ghost_table`), which makes it hydrostatic
+            (0.975-0.977 with shifting). ``"auto"`` (default): ``"ghost"`` in scenes without
+            solids, ``"zero"`` in scenes with solids, whose measured results (repose angles,
+            calibrations) were all made with ``"zero"`` (see ``docs/model.md``).
         gradient_correction: multiply the pressure gradient by the corrective matrix
             ``C_i = (d/n0 Σ w r⊗r/|r|²)^-1`` (Khayyer & Gotoh 2011), which makes it exact
             for linear pressure fields on truncated (free-surface) neighbourhoods.
@@ -92,9 +93,11 @@ class SolverSpec:
         source_gamma: weight γ of the density-deviation term in the mixed source.
         source_relaxation: relaxation coefficient of the original source, ``b = c ρ/dt² (n* - n0)/n0``;
             0.2 is the customary value of published MPS codes (the Koshizuka-lab sample code,
-            MPS-Basic). 1.0 is the literal 1996 form, which blows up in the dam break: at
-            l0 = 1 cm it stops on the Courant guard by t = 0.05 s at every Courant number tried
-            (0.05-0.2), with particles at hundreds of m/s.
+            MPS-Basic). 1.0 is the literal 1996 form, which blows up in the dam break with
+            zero-pressure virtual particles: at l0 = 1 cm it stopped on the Courant guard by
+            t = 0.05 s at every Courant number tried (0.05-0.2), with particles at hundreds of
+            m/s. With the fluid default (``virtual_pressure`` ghost) and shifting it runs the
+            dam break to 0.26 s (one run).
         compressibility: artificial compressibility α (1/Pa) on the diagonal of the
             pressure equation; keeps the operator positive definite.
         cg_tol: relative residual at which conjugate gradients stops.
@@ -144,6 +147,12 @@ class SolverSpec:
             With ``friction="pressure"`` it adds the half particle between the centre (where ``P``
             lives) and the lower face, ``ρ |g| l0 / 2``: without it the P ≈ 0 rows of a thin layer
             slide without friction and a spread heap never stops.
+        shifting: strength ``C`` of particle shifting (:mod:`jaxmps.physics.shifting`): after
+            the projection each fluid particle moves ``-C l0² (d/n0) Σ_j r_ij w_ij / |r_ij|²``,
+            away from where its neighbours crowd (tangentially at the free surface), at most
+            0.1 l0 per step. 0.01 (default) keeps still water's particle distribution even (bottom
+            pressure std over time 0.1-0.2 % against 4-7 % without); 0 leaves it out of the trace.
+            Solids are never shifted.
         has_fluid: the scene contains fluid particles.
         has_solid: the scene contains solid (granular) particles.
         domain_lo: lower corner of the region particles live in (m).
@@ -168,7 +177,7 @@ class SolverSpec:
     pressure_source: str = "mixed"
     gradient: str = "min"
     free_surface: str = "virtual"
-    virtual_pressure: str = "zero"
+    virtual_pressure: str = "auto"
     gradient_correction: bool = True
     clamp_negative_pressure: bool = True
     source_gamma: float = 0.01
@@ -189,6 +198,7 @@ class SolverSpec:
     stacking_includes_self: bool = True
     has_fluid: bool = True
     has_solid: bool = False
+    shifting: float = 0.01
     neighbor_skin: float = 0.6
     courant_max: float = 0.5
     n_dummy: int = 0
@@ -231,9 +241,12 @@ class SolverSpec:
             fail("free_surface", self.free_surface, f"choose one of {FREE_SURFACES}")
         if self.virtual_pressure not in VIRTUAL_PRESSURES:
             fail("virtual_pressure", self.virtual_pressure, f"choose one of {VIRTUAL_PRESSURES}")
-        if self.virtual_pressure != "zero" and self.free_surface != "virtual":
+        if self.virtual_pressure == "ghost" and self.free_surface != "virtual":
             fail("virtual_pressure", self.virtual_pressure, "virtual particles exist only with "
-                 "free_surface='virtual'; keep virtual_pressure='zero' with free_surface='dirichlet'")
+                 "free_surface='virtual'; use virtual_pressure='auto' or 'zero' with free_surface='dirichlet'")
+        if not (math.isfinite(self.shifting) and 0.0 <= self.shifting <= 0.1):
+            fail("shifting", self.shifting, "the shifting strength must lie in [0, 0.1]; 0.01 is the default, "
+                 "0 turns it off (0.1 already raises still water's spurious speed)")
         if self.friction not in FRICTION_MODELS:
             fail("friction", self.friction, f"choose one of {FRICTION_MODELS}")
         if not 0.0 <= self.source_gamma <= 1.0:
@@ -262,6 +275,13 @@ class SolverSpec:
             fail("friction", self.friction, "friction acts on solid particles; the scene has none (set friction='none')")
 
     # Lattice constants, computed from a perfect lattice (see kernels.lattice_constants).
+    @property
+    def virtual_pressure_model(self) -> str:
+        """``virtual_pressure`` with ``"auto"`` resolved: ``"ghost"`` without solids, else ``"zero"``."""
+        if self.virtual_pressure != "auto":
+            return self.virtual_pressure
+        return "ghost" if self.free_surface == "virtual" and not self.has_solid else "zero"
+
     @property
     def n0_density(self) -> float:
         return lattice_constants(self.dim, self.re_density)[0]

@@ -15,7 +15,11 @@ Order of operations (Koshizuka & Oka 1996, §3):
    solve, so the pressure removes the divergence viscosity adds;
 4. number density ``n*`` at ``r*``, free surface, pressure equation, CG solve;
    projection: ``u = u* - dt/ρ ∇P``, ``r = r* + dt² ν∇²u - dt² /ρ ∇P``;
-5. escape: a moving particle that ends the step outside the domain box leaves the
+   then particle shifting [fluid, ``spec.shifting > 0``]: each fluid particle moves away from
+   where its neighbours crowd at ``r*``, tangentially at the free surface
+   (:mod:`jaxmps.physics.shifting`);
+5. friction [solid, after the projection for every stage but ``"explicit"``];
+6. escape: a moving particle that ends the step outside the domain box leaves the
    simulation. It is parked ``far`` (beyond every radius) outside the face it
    crossed and frozen there; a particle outside the box is never moved and never
    takes part in any equation, so fluid that splashes out of an open tank cannot
@@ -35,6 +39,7 @@ from .neighbors import NeighborSearch, gather, overflowed, own, pair_geometry
 from .kernels import flat_surface_ghost_table
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide
+from .physics.shifting import shifting_displacement
 from .physics.friction import (contact_crossing_constant, friction_acceleration, implicit_friction,
                                pairwise_friction, stacking_weight, viscoplastic_friction)
 from .physics.viscosity import viscous_acceleration
@@ -255,10 +260,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             if spec.free_surface == "virtual":
                 # Deficit below the surface threshold: a continuous function of the neighbourhood, zero
                 # for interior particles whose number density only dips by disorder.
-                n_lap_all = number_density(pair_weights(geometry, r_laplacian))
+                w_lap_all = pair_weights(geometry, r_laplacian)
+                n_lap_all = number_density(w_lap_all)
                 deficit = spec.surface_beta * spec.n0_laplacian - n_lap_all
                 missing = jnp.where(moving, jnp.maximum(deficit, 0.0), 0.0)
-                if spec.virtual_pressure == "ghost":
+                if spec.virtual_pressure_model == "ghost":
                     # virtual neighbours carry the pressure extrapolated to zero half a spacing out
                     deficits, kappas = flat_surface_ghost_table(spec.dim, spec.re_laplacian, spec.surface_beta)
                     missing = missing * jnp.interp(missing, jnp.asarray(deficits, missing.dtype),
@@ -284,6 +290,15 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             u_corr = jnp.where(moving[:, None], -dt / rho * grad_p, 0.0)
             velocity = u_star + u_corr
             position = r_star + dt * (u_corr + du_viscous) if spec.viscosity else r_star + dt * u_corr
+
+        if spec.shifting > 0 and spec.has_fluid:
+            with jax.named_scope("shifting"):
+                # the surface rows: a virtual-particle deficit, or the flag under "dirichlet"
+                at_surface = (missing > 0) if spec.free_surface == "virtual" else surface
+                w_all_lap = w_lap_all if spec.free_surface == "virtual" else pair_weights(geometry, r_laplacian)
+                shift = shifting_displacement(geometry, w_density, w_all_lap, at_surface, spec.shifting,
+                                              spec.n0_density, l0)
+                position = jnp.where((kind == FLUID)[:, None], position + shift, position)
 
         if spec.friction != "none" and spec.friction_stage == "projected":
             # Static friction against this step's sliding: applied to the projected velocities, so it can
@@ -318,7 +333,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 velocity = velocity + du
                 position = position + dt * du
 
-        # 5. escape: park what left the box this step beyond every radius, at rest
+        # 6. escape: park what left the box this step beyond every radius, at rest
         escaped = moving & outside_domain(position, spec)  # [rows]
         position = jnp.where(escaped[:, None], park_outside(position, spec, far), position)
         velocity = jnp.where(escaped[:, None], 0.0, velocity)

@@ -38,9 +38,9 @@ def still_water():
     """Still water, 20 x 20 particles at l0 = 1 cm, 5 s after a 1 s settling period, three runs.
 
     The runs differ only by dt x (1, 1 + 1e-5, 1 - 1e-5): the column's statistics over 5 s are
-    chaotic, and runs that differ by round-off give a bottom-pressure std over time of 0.5 % or 3-8 %
-    and a mean of 0.90-1.06 (measured on two versions of the code that differ only in round-off, six
-    runs). One trajectory would pass or fail a target by luck; the targets are checked on every run.
+    chaotic. Without particle shifting (``shifting=0``, ``virtual_pressure="zero"``), runs that differ by
+    round-off gave a bottom-pressure std over time of 0.5 % or 3-8 % and a mean of 0.90-1.06. One
+    trajectory would pass or fail a target by luck; the targets are checked on every run.
     """
     import dataclasses
 
@@ -62,7 +62,8 @@ def still_water():
 
 
 def test_still_water_stays_near_hydrostatic(still_water):
-    """A guard against breakage, not the issue's targets (those are the strict xfails below): in every run
+    """A guard against breakage, looser than the issue's targets (the tests below; the speed target is a strict
+    xfail): in every run
     the bottom pressure stays within 15 % of rho g (H - y) on average and its std over time below 10 %
     (the C++ MPS-Basic peer fluctuates by 6.3 %), and the RMS spurious speed below 2 % of sqrt(gH)."""
     for run in still_water["runs"]:
@@ -71,11 +72,8 @@ def test_still_water_stays_near_hydrostatic(still_water):
         assert np.sqrt(np.mean(speed**2)) < 0.02 * still_water["sqrt_gH"]
 
 
-@pytest.mark.xfail(strict=True, reason="bottom pressure std over time 5.6, 7.3 and 4.0 % in the three runs that "
-                                       "differ by dt x (1, 1 +- 1e-5) (0.5-7.6 % on earlier code; target < 2 % in "
-                                       "every run): the statistics of the 400-particle column are chaotic; see "
-                                       "benchmarks/README.md")
 def test_still_water_bottom_pressure_is_steady(still_water):
+    """Measured: std 0.17, 0.13 and 0.10 % (4.0-7.3 % without shifting)."""
     stds = [run["ratio"].std() for run in still_water["runs"]]
     assert max(stds) < 0.02, f"bottom pressure std over time {np.round(stds, 4)} rho g (H - y)"
 
@@ -87,36 +85,28 @@ def test_still_water_keeps_every_particle_in_the_tank(still_water):
         assert pos[..., 0].min() > -half and pos[..., 0].max() < 0.2 + half and pos[..., 1].min() > -half
 
 
-@pytest.mark.xfail(strict=True, reason="mean bottom pressure 1.030, 1.009 and 0.902 rho g (H - y) in the three runs "
-                                       "at l0 = 1 cm (0.90-1.06 on earlier code) "
-                                       "(target within 3 % in every run): the default virtual surface puts P = 0 "
-                                       "1.2 spacings above the top row (+5.6 % in a steady run), and the chaotic "
-                                       "runs dip below; see docs/model.md")
 def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
+    """Measured: 0.975, 0.976 and 0.977 (0.90-1.03 with ``virtual_pressure="zero"`` and no shifting)."""
     means = [run["ratio"].mean() for run in still_water["runs"]]
     assert max(abs(m - 1.0) for m in means) < 0.03, f"mean bottom pressure {np.round(means, 4)} rho g (H - y)"
 
 
-@pytest.mark.xfail(strict=True, reason="measured max spurious speed 9.8, 6.9 and 5.7 % of sqrt(gH) in the three runs "
-                                       "at l0 = 1 cm (5-13 % on earlier code; target 1 %): "
-                                       "the square-lattice shear mode of the min-pressure gradient; see "
-                                       "benchmarks/README.md")
+@pytest.mark.xfail(strict=True, reason="measured max spurious speed 5.3, 5.4 and 5.7 % of sqrt(gH) in the three runs "
+                                       "at l0 = 1 cm with shifting (5.7-9.8 % without; target 1 %), RMS 0.6-0.7 %: "
+                                       "the fastest particle sits in the surface row in every run, and interior rows "
+                                       "reach 2-3 %; see docs/model.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):
     top = max(run["speed"].max() for run in still_water["runs"])
     assert top < 0.01 * still_water["sqrt_gH"], f"max spurious speed {top:.4f} m/s"
 
 
-def test_still_water_with_ghost_virtual_pressure_has_hydrostatic_bottom_pressure():
-    """``virtual_pressure="ghost"`` moves the virtual surface's P = 0 from ~1.2 spacings above the top row
-    to half a spacing above it: the +5.6 % of the default becomes hydrostatic within 3 %."""
-    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, virtual_pressure="ghost")
-    kind = np.asarray(scene.state.kind)
-    result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
-    settled = result.times >= 1.0
-    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
-                                scene.spec.l0, 0.2, float(scene.params.rho), 9.81)
-    assert abs(ratio.mean() - 1.0) < 0.03, f"mean bottom pressure {ratio.mean():.4f} rho g (H - y)"
-    assert ratio.std() < 0.02, f"bottom pressure std over time {ratio.std():.4f}"
+def test_virtual_pressure_auto_is_ghost_for_fluids_and_zero_with_solids():
+    fluid = jaxmps.build_scene("hydrostatic", l0=0.02, width=0.1, height=0.1).spec
+    solid = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3, material="solid").spec
+    assert fluid.virtual_pressure == solid.virtual_pressure == "auto"
+    assert fluid.virtual_pressure_model == "ghost" and solid.virtual_pressure_model == "zero"
+    assert fluid.replace(free_surface="dirichlet").virtual_pressure_model == "zero"
+    assert solid.replace(virtual_pressure="ghost").virtual_pressure_model == "ghost"
 
 
 def test_viscous_shear_layer_decays_like_its_analytic_modes():
@@ -163,12 +153,15 @@ def test_coarse_dam_break_front_follows_koshizuka_oka():
 
 def test_coarse_dam_break_with_the_original_source_runs_and_follows_koshizuka_oka():
     """The original (density-deviation) source with its customary relaxation 0.2 runs the dam break
-    through the front's whole range; the literal form (relaxation 1) stops on the Courant guard."""
+    through the front's whole range; the literal form (relaxation 1) stops on the Courant guard with
+    zero-pressure virtual particles (the setting of solid scenes; measured at t = 0.15 s, 0.04 s without shifting). With the fluid default (ghost virtual
+    pressure) it runs to 0.26 s: front 0.021 L from Koshizuka & Oka's curve with shifting, 0.045 L without."""
     scene = jaxmps.build_scene("dam-break", l0=0.01, pressure_source="original")
     result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
     report = obs.dam_break_report(result.times, result.frames["position"], scene.state.kind, scene.spec.l0,
                                   scene.info["column_width"])
     assert report["vs_koshizuka_oka_mps"]["mean_abs"] < 0.08, report["vs_koshizuka_oka_mps"]
-    literal = jaxmps.build_scene("dam-break", l0=0.01, pressure_source="original", source_relaxation=1.0)
+    literal = jaxmps.build_scene("dam-break", l0=0.01, pressure_source="original", source_relaxation=1.0,
+                                 virtual_pressure="zero")
     with pytest.raises(SimulationError, match="Courant"):
-        simulate(literal, t_end=0.1, frame_dt=0.005, progress=False)
+        simulate(literal, t_end=0.2, frame_dt=0.005, progress=False)
