@@ -61,7 +61,7 @@ def test_identifiability_on_known_sensitivities():
 def _central_difference(objective, theta, h=1e-4):
     # A small step in float64: a 1% step straddles discrete events (collisions, neighbourhood minima switching)
     # and measures a secant of a rough function, not its derivative (at nu = 5e-3: kinetic-energy slope
-    # -250 at h = 1e-2, -217.573 at 1e-4, against the rollout derivative -217.576).
+    # -128 at h = 1e-2, -198.502 at 1e-4, against the rollout derivative -198.517).
     plus = objective.value(np.array([theta * (1 + h)]))[0]
     minus = objective.value(np.array([theta * (1 - h)]))[0]
     return (plus - minus) / (2 * h * theta)
