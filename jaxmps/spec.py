@@ -83,7 +83,8 @@ class SolverSpec:
             bottom pressure at 20 rows); ``"ghost"`` gives them the pressure extrapolated
             linearly to zero half a spacing above the surface row
             (:func:`jaxmps.kernels.flat_surface_ghost_table`), which makes it hydrostatic
-            (0.975-0.977 with shifting). ``"auto"`` (default): ``"ghost"`` in scenes without
+            (0.981-0.983 without shifting, 0.975-0.977 with) but, without shifting, doubles
+            the spurious speed. ``"auto"`` (default): ``"ghost"`` in scenes without
             solids, ``"zero"`` in scenes with solids, whose measured results (repose angles,
             calibrations) were all made with ``"zero"`` (see ``docs/model.md``).
         gradient_correction: multiply the pressure gradient by the corrective matrix
@@ -150,9 +151,9 @@ class SolverSpec:
         shifting: strength ``C`` of particle shifting (:mod:`jaxmps.physics.shifting`): after
             the projection each fluid particle moves ``-C l0² (d/n0) Σ_j r_ij w_ij / |r_ij|²``,
             away from where its neighbours crowd (tangentially at the free surface), at most
-            0.1 l0 per step. 0.01 (default) keeps still water's particle distribution even (bottom
-            pressure std over time 0.1-0.2 % against 4-7 % without); 0 leaves it out of the trace.
-            Solids are never shifted.
+            0.1 l0 per step. 0.01 (default) keeps still water's particles evenly spaced and halves
+            its spurious speed (max 5.3-5.7 % of sqrt(gH) against 10-13 % without, at l0 = 1 cm);
+            0 leaves it out of the trace. Solids are never shifted.
         has_fluid: the scene contains fluid particles.
         has_solid: the scene contains solid (granular) particles.
         domain_lo: lower corner of the region particles live in (m).
@@ -274,7 +275,6 @@ class SolverSpec:
         if self.friction != "none" and not self.has_solid:
             fail("friction", self.friction, "friction acts on solid particles; the scene has none (set friction='none')")
 
-    # Lattice constants, computed from a perfect lattice (see kernels.lattice_constants).
     @property
     def virtual_pressure_model(self) -> str:
         """``virtual_pressure`` with ``"auto"`` resolved: ``"ghost"`` without solids, else ``"zero"``."""
@@ -282,6 +282,7 @@ class SolverSpec:
             return self.virtual_pressure
         return "ghost" if self.free_surface == "virtual" and not self.has_solid else "zero"
 
+    # Lattice constants, computed from a perfect lattice (see kernels.lattice_constants).
     @property
     def n0_density(self) -> float:
         return lattice_constants(self.dim, self.re_density)[0]

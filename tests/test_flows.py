@@ -73,7 +73,8 @@ def test_still_water_stays_near_hydrostatic(still_water):
 
 
 def test_still_water_bottom_pressure_is_steady(still_water):
-    """Measured: std 0.17, 0.13 and 0.10 % (4.0-7.3 % without shifting)."""
+    """Measured: std 0.17, 0.13 and 0.10 % (0.20-0.28 % with ghost pressures but no shifting; 4.0-7.3 % with
+    zero virtual pressure and no shifting, the defaults before)."""
     stds = [run["ratio"].std() for run in still_water["runs"]]
     assert max(stds) < 0.02, f"bottom pressure std over time {np.round(stds, 4)} rho g (H - y)"
 
@@ -92,7 +93,8 @@ def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
 
 
 @pytest.mark.xfail(strict=True, reason="measured max spurious speed 5.3, 5.4 and 5.7 % of sqrt(gH) in the three runs "
-                                       "at l0 = 1 cm with shifting (5.7-9.8 % without; target 1 %), RMS 0.6-0.7 %: "
+                                       "at l0 = 1 cm with shifting (10.0-13.2 % with ghost pressures alone, 5.7-9.8 % with "
+                                       "the earlier zero-pressure defaults; target 1 %), RMS 0.6-0.7 %: "
                                        "the fastest particle sits in the surface row in every run, and interior rows "
                                        "reach 2-3 %; see docs/model.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):

@@ -18,8 +18,10 @@ normal part would push the particle out of the fluid. The surface normal is the 
 of ``Σ_j (r_j - r_i) w_ij`` over the Laplacian radius.
 
 Measured on still water (20 rows at l0 = 1 cm, 5 s after settling, three runs that differ by
-round-off; ``docs/model.md``): ``C = 0.01`` takes the bottom-pressure std over time from
-4.0-7.3 % to 0.1-0.2 % and halves the RMS spurious speed.
+round-off; ``docs/model.md``), with ghost virtual pressures: ``C = 0.01`` halves the spurious
+speed (max 10.0-13.2 % of sqrt(gH) to 5.3-5.7 %, RMS 1.4-1.5 % to 0.58-0.66 %) and keeps the
+bottom pressure as steady (std over time 0.20-0.28 % without, 0.10-0.17 % with). With
+zero-pressure virtual particles it took the std from 4.0-7.3 % to 0.13-1.99 %.
 """
 
 from __future__ import annotations
