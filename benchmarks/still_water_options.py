@@ -88,8 +88,9 @@ def main():
                      f"{100 * r['spurious_rms_over_sqrt_gH']:.2f} %", f"{r['fastest_height_over_l0']:.1f}",
                      f"{r['cg_iterations_mean']:.0f}"])
     notes = (f"Still water {WIDTH} x {H} m at l0 = {L0} m ({int(H / L0)} rows), {T_END:g} s, statistics over "
-             f"t >= {SETTLE:g} s; one setting changed per row (two in the row of the defaults before particle shifting). Targets: mean within 3 %, max spurious speed < 1 % "
-             "of sqrt(gH). The fastest particle's height is in spacings above the floor (the top row is at 19.5).")
+             f"t >= {SETTLE:g} s; one setting changed per row (two in the row of the defaults before particle "
+             "shifting). Targets: mean within 3 %, max spurious speed < 1 % of sqrt(gH). The fastest particle's "
+             "height is in spacings above the floor (the top row is at 19.5).")
     common.write("still_water_options", dict(l0=L0, height=H, width=WIDTH, t_end=T_END, settle=SETTLE, runs=runs),
                  ["change from the defaults", "run", "mean p / rho g (H-y)", "std over time", "max |u| / sqrt(gH)",
                   "RMS |u| / sqrt(gH)", "fastest at y / l0", "CG it"], rows, notes)

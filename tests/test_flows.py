@@ -93,8 +93,8 @@ def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
 
 
 @pytest.mark.xfail(strict=True, reason="measured max spurious speed 5.3, 5.4 and 5.7 % of sqrt(gH) in the three runs "
-                                       "at l0 = 1 cm with shifting (10.0-13.2 % with ghost pressures alone, 5.7-9.8 % with "
-                                       "the earlier zero-pressure defaults; target 1 %), RMS 0.6-0.7 %: "
+                                       "at l0 = 1 cm with shifting (10.0-13.2 % with ghost pressures alone, "
+                                       "5.7-9.8 % with the earlier zero-pressure defaults; target 1 %), RMS 0.6-0.7 %: "
                                        "the fastest particle sits in the surface row in every run, and interior rows "
                                        "reach 2-3 %; see docs/model.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):
@@ -156,8 +156,9 @@ def test_coarse_dam_break_front_follows_koshizuka_oka():
 def test_coarse_dam_break_with_the_original_source_runs_and_follows_koshizuka_oka():
     """The original (density-deviation) source with its customary relaxation 0.2 runs the dam break
     through the front's whole range; the literal form (relaxation 1) stops on the Courant guard with
-    zero-pressure virtual particles (the setting of solid scenes; measured at t = 0.15 s, 0.04 s without shifting). With the fluid default (ghost virtual
-    pressure) it runs to 0.26 s: front 0.021 L from Koshizuka & Oka's curve with shifting, 0.045 L without."""
+    zero-pressure virtual particles (the setting of solid scenes; measured at t = 0.15 s, 0.04 s without
+    shifting). With the fluid default (ghost virtual pressure) it runs to 0.26 s: front 0.021 L from
+    Koshizuka & Oka's curve with shifting, 0.045 L without."""
     scene = jaxmps.build_scene("dam-break", l0=0.01, pressure_source="original")
     result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
     report = obs.dam_break_report(result.times, result.frames["position"], scene.state.kind, scene.spec.l0,

@@ -23,8 +23,9 @@ def _shift(pos, strength=0.01, at_surface=None):
     geom = pair_geometry(x, nbrs.idx, far=1.0)
     if at_surface is None:
         at_surface = np.zeros(len(pos), bool)
-    shift = shifting_displacement(geom, pair_weights(geom, spec.re_density * L0), pair_weights(geom, spec.re_laplacian * L0),
-                                  jnp.asarray(at_surface), strength, spec.n0_density, L0)
+    w_density = pair_weights(geom, spec.re_density * L0)
+    w_surface = pair_weights(geom, spec.re_laplacian * L0)
+    shift = shifting_displacement(geom, w_density, w_surface, jnp.asarray(at_surface), strength, spec.n0_density, L0)
     return np.asarray(shift)
 
 
