@@ -56,6 +56,13 @@ def _inverse_square(geometry: PairGeometry, w: jax.Array) -> jax.Array:
     return jnp.where(w > 0, w / (geometry.distance**2), 0.0)
 
 
+def displacement_sum(geometry: PairGeometry, coef: jax.Array) -> jax.Array:
+    """``Σ_j c_ij (r_j - r_i)`` → ``[rows, dim]``, one coordinate at a time (faster on the CPU than a
+    trailing dimension of 2-3). ``coef`` is ``[rows, k]``, zero in empty slots."""
+    dim = geometry.displacement.shape[-1]
+    return jnp.stack([slot_sum(coef * geometry.displacement[..., d]) for d in range(dim)], axis=-1)
+
+
 def gradient(values: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float, reference=None) -> jax.Array:
     """``<∇φ>_i = d/n0 Σ_j (φ_j - φ̂_i) r_ij w_ij / |r_ij|²`` → ``[n, dim]``.
 
@@ -71,8 +78,7 @@ def gradient(values: jax.Array, geometry: PairGeometry, w: jax.Array, n0: float,
     dim = geometry.displacement.shape[-1]
     ref = own(values, geometry) if reference is None else reference
     diff = gather(values, geometry) - ref[:, None]
-    coef = diff * _inverse_square(geometry, w)
-    return (dim / n0) * jnp.stack([slot_sum(coef * geometry.displacement[..., d]) for d in range(dim)], axis=-1)
+    return (dim / n0) * displacement_sum(geometry, diff * _inverse_square(geometry, w))
 
 
 def gradient_correction_matrix(geometry: PairGeometry, w: jax.Array, n0: float, min_det: float = 0.2) -> jax.Array:

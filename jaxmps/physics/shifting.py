@@ -29,7 +29,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..neighbors import PairGeometry, slot_sum
+from ..neighbors import PairGeometry
+from ..operators import _inverse_square, displacement_sum
 from . import note_traced
 
 MAX_SHIFT = 0.1  # largest shift per step, in l0
@@ -50,10 +51,10 @@ def shifting_displacement(geometry: PairGeometry, w_density, w_surface, at_surfa
     """
     note_traced("shifting")
     dim = geometry.displacement.shape[-1]
-    inverse_square = jnp.where(w_density > 0, w_density / geometry.distance**2, 0.0)
-    crowding = jnp.stack([slot_sum(geometry.displacement[..., d] * inverse_square) for d in range(dim)], axis=-1)
+    # the MPS gradient of a uniform field with zero reference: d/n0 Σ_j r_ij w_ij / |r_ij|²
+    crowding = displacement_sum(geometry, _inverse_square(geometry, w_density))
     shift = -strength * l0 * l0 * (dim / n0) * crowding
-    inward = jnp.stack([slot_sum(geometry.displacement[..., d] * w_surface) for d in range(dim)], axis=-1)
+    inward = displacement_sum(geometry, w_surface)
     normal = inward / jnp.sqrt(jnp.sum(inward * inward, axis=-1, keepdims=True) + (1e-6 * l0) ** 2)
     tangential = shift - jnp.sum(shift * normal, axis=-1, keepdims=True) * normal
     shift = jnp.where(at_surface[:, None], tangential, shift)
