@@ -117,6 +117,12 @@ class SolverSpec:
             between 1,640 and 2,408 rows; 41 % slower at 758).
         collision_ratio: pairs closer than this times l0 and approaching collide.
         restitution: coefficient of restitution of the collision model.
+        hard_core_ratio: solid grains are impenetrable within this times l0
+            (:func:`jaxmps.physics.collision.hard_core`, beyond the paper): at the end of each step
+            a solid particle closer than that to a solid or wall partner stops approaching it and
+            is moved out by part of the overlap. 0 (default) leaves it out of the trace; fluids
+            never take part. Without it solid particles close up to 0.6-0.7 l0 in vertical chains
+            with gaps between them; 0.9 keeps the packing isotropic (``docs/model.md``).
         viscosity: trace the viscous term (fluid scenes with ν > 0).
         friction: ``"none"``, ``"stacking"`` (the paper's stacking-weight normal force)
             or ``"pressure"`` (Coulomb friction with the solved pressure).
@@ -190,6 +196,7 @@ class SolverSpec:
     cg_preconditioner: str = "auto"
     collision_ratio: float = 0.7
     restitution: float = 0.2
+    hard_core_ratio: float = 0.0
     viscosity: bool = True
     friction: str = "none"
     friction_stage: str = "implicit"
@@ -268,6 +275,9 @@ class SolverSpec:
             fail("collision_ratio", self.collision_ratio, "must lie in [0, 1) (0 disables collisions)")
         if not 0.0 <= self.restitution <= 1.0:
             fail("restitution", self.restitution, "must lie in [0, 1]")
+        if not 0.0 <= self.hard_core_ratio < 1.0:
+            fail("hard_core_ratio", self.hard_core_ratio, "must lie in [0, 1) (0 disables the hard core; 0.9 is "
+                 "measured in docs/model.md)")
         if self.neighbor_skin < 0:
             fail("neighbor_skin", self.neighbor_skin, "must be >= 0 (in units of l0)")
         if self.n_dummy < 0:

@@ -19,6 +19,9 @@ Order of operations (Koshizuka & Oka 1996, §3):
    where its neighbours crowd at ``r*``, tangentially at the free surface
    (:mod:`jaxmps.physics.shifting`);
 5. friction [solid, after the projection for every stage but ``"explicit"``];
+   then the hard core [solid, ``spec.hard_core_ratio > 0``]: solid pairs (and solid-wall pairs)
+   closer than ``hard_core_ratio · l0`` at the end-of-step positions stop approaching and are
+   moved apart by part of the overlap (:func:`jaxmps.physics.collision.hard_core`);
 6. escape: a moving particle that ends the step outside the domain box leaves the
    simulation. It is parked ``far`` (beyond every radius) outside the face it
    crossed and frozen there; a particle outside the box is never moved and never
@@ -38,7 +41,7 @@ from . import pressure as pressure_lib
 from .neighbors import NeighborSearch, gather, overflowed, own, pair_geometry
 from .kernels import flat_surface_ghost_table
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
-from .physics.collision import collide
+from .physics.collision import collide, hard_core
 from .physics.shifting import shifting_displacement
 from .physics.friction import (contact_crossing_constant, friction_acceleration, implicit_friction,
                                pairwise_friction, stacking_weight, viscoplastic_friction)
@@ -332,6 +335,14 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 du = contact_friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, params, rows)
                 velocity = velocity + du
                 position = position + dt * du
+
+        if spec.hard_core_ratio > 0 and spec.has_solid:
+            with jax.named_scope("hard_core"):
+                # at the end-of-step positions (the list built at r* covers them: they moved less than the skin)
+                end_geometry = pair_geometry(jnp.concatenate([position, state.position[rows:]]), nbrs.idx, far, rows)
+                dr, du = hard_core(_pad_rows(velocity, n), kind_all == SOLID, (kind_all == WALL) | (kind_all == DUMMY),
+                                   end_geometry, spec.hard_core_ratio * l0)
+                position, velocity = position + dr, velocity + du
 
         # 6. escape: park what left the box this step beyond every radius, at rest
         escaped = moving & outside_domain(position, spec)  # [rows]

@@ -1,8 +1,14 @@
-"""Collision model for too-close particle pairs (Koshizuka-lab textbook, MPS-Basic).
+"""Collision model for too-close particle pairs (Koshizuka-lab textbook, MPS-Basic), and the
+hard core of solid grains (beyond the paper).
 
 Pairs closer than ``collision_ratio · l0`` that approach each other exchange
 the normal part of their relative velocity with restitution ``e``; a fixed
 particle (wall, dummy) acts as a partner of infinite mass.
+
+The hard core (:func:`hard_core`) makes a grain of diameter about ``l0`` impenetrable: the number
+density alone lets solid particles close up to 0.6-0.7 l0 inside vertical chains while gaps of
+about 2 l0 open between the chains, an anisotropic packing whose ``n`` equals ``n0``, so the
+pressure never pushes it back (``docs/model.md``, *Granular friction*).
 """
 
 from __future__ import annotations
@@ -38,3 +44,39 @@ def collide(velocity, moving, geometry: PairGeometry, distance_limit, restitutio
     impulse = jnp.where(close & (approach > 0), share * approach, 0.0)
     dv = -jnp.stack([slot_sum(impulse * normal[d]) for d in range(dim)], axis=-1)
     return jnp.where(own(moving, geometry)[:, None], u_i + dv, u_i)
+
+
+def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -> tuple[jax.Array, jax.Array]:
+    """Position and velocity changes ``([rows, dim], [rows, dim])`` of the solid rows from their hard cores.
+
+    A solid particle and a solid or fixed partner (wall, dummy) closer than ``distance_limit``
+    form a contact: if they approach, the normal part of their relative velocity is removed
+    (restitution 0: grains at rest on each other do not bounce), and their centres are moved apart
+    by a quarter of the overlap each, half of it against a fixed partner (one Jacobi sweep per
+    step, relaxed by one half, so the overlaps of a packed heap close over a few steps without
+    overshooting). Fluid rows and fluid partners take no part. Piecewise linear in the positions,
+    so it differentiates almost everywhere.
+
+    Args:
+        velocity: ``[n, dim]`` velocities.
+        solid: ``[n]`` bool, solid particles (the rows that get a hard core).
+        static: ``[n]`` bool, walls and dummies (partners of infinite mass).
+        geometry: pair geometry of the positions to correct.
+        distance_limit: contact distance (m), ``hard_core_ratio · l0``.
+    """
+    note_traced("hard_core")
+    solid_j = gather(solid, geometry)
+    static_j = gather(static, geometry)
+    contact = (geometry.valid & own(solid, geometry)[:, None] & (solid_j | static_j)
+               & (geometry.distance < distance_limit))
+    dim = velocity.shape[-1]
+    normal = [geometry.displacement[..., d] / geometry.distance for d in range(dim)]  # i -> j
+    u_i = own(velocity, geometry)
+    approach = sum((u_i[:, d, None] - gather(velocity[:, d], geometry)) * normal[d] for d in range(dim))
+    share = jnp.where(static_j, 1.0, 0.5)
+    impulse = jnp.where(contact & (approach > 0), share * approach, 0.0)
+    overlap = jnp.where(contact, 0.5 * share * (distance_limit - geometry.distance), 0.0)
+    du = -jnp.stack([slot_sum(impulse * normal[d]) for d in range(dim)], axis=-1)
+    dr = -jnp.stack([slot_sum(overlap * normal[d]) for d in range(dim)], axis=-1)
+    solid_rows = own(solid, geometry)[:, None]
+    return jnp.where(solid_rows, dr, 0.0), jnp.where(solid_rows, du, 0.0)

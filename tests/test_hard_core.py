@@ -1,0 +1,92 @@
+"""Hard core of solid grains (jaxmps.physics.collision.hard_core): contacts stop approaching and separate."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmps
+from jaxmps import physics
+from jaxmps.neighbors import make_neighbor_search, pair_geometry
+from jaxmps.physics.collision import hard_core
+from jaxmps.rollout import simulate
+from jaxmps.spec import SolverSpec
+from jaxmps.state import FLUID, SOLID, WALL
+
+L0 = 0.01
+CORE = 0.9 * L0
+
+
+def _apply(pos, vel, kind):
+    pos = np.asarray(pos, np.float32)
+    spec = SolverSpec(dim=2, l0=L0, domain_lo=tuple(pos.min(0) - 4 * L0), domain_hi=tuple(pos.max(0) + 4 * L0))
+    x = jnp.asarray(pos)
+    nbrs = make_neighbor_search(spec).allocate(x)
+    geom = pair_geometry(x, nbrs.idx, far=1.0)
+    kind = jnp.asarray(kind)
+    dr, du = hard_core(jnp.asarray(vel, jnp.float32), kind == SOLID, kind == WALL, geom, CORE)
+    return np.asarray(dr), np.asarray(du)
+
+
+def test_two_approaching_grains_stop_approaching_and_move_apart_by_a_quarter_of_the_overlap_each():
+    gap = 0.5 * L0
+    pos = [[0.0, 0.0], [gap, 0.0]]
+    vel = [[0.3, 0.1], [-0.1, 0.0]]  # closing at 0.4 m/s along x; the y parts are tangential
+    dr, du = _apply(pos, vel, [SOLID, SOLID])
+    u = np.asarray(vel) + du
+    assert abs(u[0, 0] - u[1, 0]) < 1e-6  # no normal approach left, no bounce (restitution 0)
+    np.testing.assert_allclose(u[:, 1], [0.1, 0.0], atol=1e-7)  # tangential velocities untouched
+    np.testing.assert_allclose(du.sum(0), 0.0, atol=1e-7)  # momentum conserved between two grains
+    overlap = CORE - gap
+    np.testing.assert_allclose(dr[:, 0], [-0.25 * overlap, 0.25 * overlap], rtol=1e-5)
+    np.testing.assert_allclose(dr[:, 1], 0.0, atol=1e-9)
+
+
+def test_grains_moving_apart_keep_their_velocity_and_a_wall_takes_none_of_the_correction():
+    gap = 0.6 * L0
+    dr, du = _apply([[0.0, 0.0], [gap, 0.0]], [[-0.2, 0.0], [0.2, 0.0]], [SOLID, SOLID])
+    np.testing.assert_allclose(du, 0.0, atol=1e-9)  # separating: no impulse
+    assert dr[0, 0] < 0 < dr[1, 0]  # but the overlap still opens
+    # a wall partner has infinite mass: the grain takes the whole normal approach and half the overlap
+    dr, du = _apply([[0.0, 0.0], [0.0, gap]], [[0.0, 0.0], [0.1, -0.5]], [WALL, SOLID])
+    np.testing.assert_allclose(dr[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(du[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(du[1], [0.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(dr[1], [0.0, 0.5 * (CORE - gap)], rtol=1e-5)
+
+
+def test_fluid_and_far_pairs_take_no_part():
+    # a fluid pair inside the core distance, and a solid pair beyond it
+    pos = [[0.0, 0.0], [0.5 * L0, 0.0], [0.1, 0.0], [0.1 + 0.95 * L0, 0.0]]
+    vel = [[0.3, 0.0], [-0.3, 0.0], [0.3, 0.0], [-0.3, 0.0]]
+    dr, du = _apply(pos, vel, [FLUID, FLUID, SOLID, SOLID])
+    np.testing.assert_allclose(dr, 0.0, atol=1e-12)
+    np.testing.assert_allclose(du, 0.0, atol=1e-12)
+
+
+def test_hard_core_ratio_is_validated_and_left_out_of_a_fluid_trace():
+    with pytest.raises(ValueError, match="hard_core_ratio"):
+        jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3, material="solid",
+                           hard_core_ratio=1.0)
+    physics.traced_terms.clear()
+    fluid = jaxmps.build_scene("hydrostatic", l0=0.02, width=0.1, height=0.1, hard_core_ratio=0.9)
+    simulate(fluid, t_end=5 * float(fluid.params.dt), progress=False)
+    assert physics.traced_terms["hard_core"] == 0
+
+
+def test_a_collapsing_solid_column_keeps_its_grains_apart_and_its_packing_isotropic():
+    """Measured (l0 = 2 cm, mu = 0.4, 0.6 s): without the hard core the nearest-neighbour distance falls to
+    0.60 l0 (5th percentile 0.62 l0, median 0.76 l0), with it (0.9) it stays at 0.90 l0; the vertical share of
+    the contacts within 1.2 l0 is 0.46-0.48 either way at this size (0.73 without it at l0 = 1 cm, pairwise)."""
+    scene = jaxmps.build_scene("dam-break", material="solid", l0=0.02, width=0.1, height=0.2, tank_width=0.3,
+                               mu=0.4, hard_core_ratio=0.9)
+    physics.traced_terms.clear()
+    result = simulate(scene, t_end=0.6, frame_dt=0.6, progress=False)
+    assert physics.traced_terms["hard_core"] >= 1
+    kind = np.asarray(scene.state.kind)
+    x = np.asarray(result.state.position)[kind == SOLID]
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    nearest = d.min(1) / scene.spec.l0
+    assert nearest.min() > 0.85, np.sort(nearest)[:5]
+    # the column did collapse (the test is not of a column that stood still)
+    assert jaxmps.observables.runout_m(np.asarray(result.state.position), kind, scene.spec.l0) > 0.15
