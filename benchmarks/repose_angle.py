@@ -83,14 +83,19 @@ def main():
     ap.add_argument("--report-only", action="store_true", help="rewrite the table from the rows of an earlier run")
     ap.add_argument("--resume", action="store_true", help="keep the rows of an earlier run of the same configuration")
     ap.add_argument("--mus", default="0.1,0.2,0.3,0.4,0.6,0.8", help="comma-separated friction coefficients")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="scene or solver option for every row (repeatable), e.g. hard_core_ratio=0.9")
+    ap.add_argument("--name", help="result file name (default repose_angle[_quick][_STAGE])")
     args = ap.parse_args()
     mus = [float(m) for m in args.mus.split(",")]
     if args.quick:
         name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
     else:
         name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
+    options.update(common.parse_settings(args.set))
     frictions = args.frictions.split(",")
-    name_out = "repose_angle" + ("_quick" if args.quick else "") + ("" if args.stage == "implicit" else "_" + args.stage)
+    name_out = args.name or ("repose_angle" + ("_quick" if args.quick else "")
+                             + ("" if args.stage == "implicit" else "_" + args.stage))
     config = dict(scene=name, options=options, t_end=t_end, members=args.members, stage=args.stage)
     done, ran_on = [], None
     if (args.resume or args.report_only) and (common.RESULTS / f"{name_out}.json").exists():

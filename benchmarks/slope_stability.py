@@ -23,17 +23,18 @@ from jaxmps import observables as ob
 from jaxmps.neighbors import make_neighbor_search
 from jaxmps.rollout import make_rollout
 
-from common import write
+from common import parse_settings, write
 
 
-def run(stages, slopes, mus, l0, height, t_end):
+def run(stages, slopes, mus, l0, height, t_end, options=None):
     import jax
     import jax.numpy as jnp
 
     rows = []
     for stage in stages:
         for slope in slopes:
-            scene = jaxmps.build_scene("slope", l0=l0, slope_deg=slope, height=height, friction_stage=stage)
+            scene = jaxmps.build_scene("slope", l0=l0, slope_deg=slope, height=height, friction_stage=stage,
+                                       **(options or {}))
             search = make_neighbor_search(scene.spec)
             nbrs = search.allocate(scene.state.position, extra_capacity=16)
             n_steps = int(round(t_end / float(scene.params.dt)))
@@ -66,9 +67,12 @@ def main():
     ap.add_argument("--stages", default="implicit,pairwise,viscoplastic",
                     help="comma-separated friction_stage values to compare")
     ap.add_argument("--name", default="slope_stability", help="results file name (without extension)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="scene or solver option for every heap (repeatable), e.g. hard_core_ratio=0.9")
     args = ap.parse_args()
+    options = parse_settings(args.set)
     stages, slopes, mus, height = args.stages.split(","), [10, 20, 30, 40], [0.2, 0.4, 0.8], 0.08
-    rows = run(stages, slopes, mus, args.l0, height, args.t_end)
+    rows = run(stages, slopes, mus, args.l0, height, args.t_end, options)
     header = ["friction solve", "μ", "tan⁻¹ μ (deg)"] + [f"{s}° slope" for s in slopes]
     table = []
     for stage in stages:
@@ -78,10 +82,10 @@ def main():
                 r = next(r for r in rows if r["stage"] == stage and r["mu"] == mu and r["slope_deg"] == s)
                 cells.append("holds" if r["holds"] else f"slumps to {r['final_angle_deg']:.1f}°")
             table.append([stage, mu, f"{math.degrees(math.atan(mu)):.1f}"] + cells)
-    write(args.name, dict(l0=args.l0, t_end=args.t_end, height=height, rows=rows), header, table,
+    write(args.name, dict(l0=args.l0, t_end=args.t_end, height=height, options=options, rows=rows), header, table,
           notes=f"Scene slope, heap height {height} m, l0 = {args.l0} m, {args.t_end} s from rest; stacking-weight "
                 f"normal force, C_w = 0.65, C_x = 1, own weight counted. 'holds': fewer than 5 % of the particles "
-                f"moved more than l0/2.")
+                f"moved more than l0/2." + (f" Options: {options}." if options else ""))
 
 
 if __name__ == "__main__":
