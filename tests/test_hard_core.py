@@ -90,3 +90,20 @@ def test_a_collapsing_solid_column_keeps_its_grains_apart_and_its_packing_isotro
     assert nearest.min() > 0.85, np.sort(nearest)[:5]
     # the column did collapse (the test is not of a column that stood still)
     assert jaxmps.observables.runout_m(np.asarray(result.state.position), kind, scene.spec.l0) > 0.15
+
+
+def test_with_pairwise_friction_and_no_gradient_correction_the_heap_angle_follows_coulomb():
+    """The repose heap at mu = 0.4 (tan-1 mu = 21.8 deg), l0 = 1 cm, lattice start, 1.2 s.
+
+    Measured: 19.3 deg (flanks 15.0 and 23.6 deg; 17.5 deg at 1.0 s). The same heap with the default solve
+    reads 5.2 deg, with the hard core but the gradient correction kept 14.7 deg, and without the hard core
+    45.4 deg (a fan of standing chains); three perturbed starts at 1.5 s give 22.2 +- 0.7 deg
+    (benchmarks/results/repose_angle_quick_pairwise_hard_core.md).
+    """
+    mu = 0.4
+    scene = jaxmps.build_scene("repose", l0=0.01, mu=mu, friction_stage="pairwise", hard_core_ratio=0.9,
+                               gradient_correction=False)
+    result = simulate(scene, t_end=1.2, frame_dt=1.2, progress=False)
+    angle = jaxmps.observables.repose_angle_deg(np.asarray(result.state.position), np.asarray(scene.state.kind),
+                                                scene.spec.l0)
+    assert abs(angle - np.degrees(np.arctan(mu))) < 5.0, angle
