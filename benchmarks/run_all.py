@@ -20,6 +20,7 @@ import common
 
 HERE = Path(__file__).resolve().parent
 
+HARD_CORE = ["--set", "hard_core_ratio=0.9", "--set", "gradient_correction=false"]
 QUICK = [
     ("dam_break.py", ["--l0", "0.01", "--t-end", "0.26"]),
     ("scaling.py", ["--quick"]),
@@ -36,7 +37,11 @@ FULL = [
     ("dam_break.py", []), ("scaling.py", []), ("still_water.py", ["--t-end", "20"]), ("sweep_throughput.py", []),
     ("scene_skipping.py", []), ("stacking_cost.py", []), ("slope_stability.py", []), ("repose_angle.py", []),
     ("gradient_cost.py", []), ("calibration_baseline.py", []), ("ensemble_size.py", []),
-    ("accuracy_cost.py", []), ("stability.py", []), ("roofline.py", []), ("angle_recovery.py", []), ("still_water_options.py", []), ("peers.py", []),
+    ("accuracy_cost.py", []), ("stability.py", []), ("roofline.py", []), ("angle_recovery.py", []),
+    ("still_water_options.py", []), ("peers.py", []),
+    # the grains' hard core with pairwise friction and no gradient correction (docs/model.md)
+    ("repose_angle.py", ["--quick", "--stage", "pairwise", *HARD_CORE, "--name", "repose_angle_quick_pairwise_hard_core"]),
+    ("slope_stability.py", ["--stages", "pairwise", *HARD_CORE, "--name", "slope_stability_hard_core"]),
 ]
 
 
