@@ -32,18 +32,24 @@ def collide(velocity, moving, geometry: PairGeometry, distance_limit, restitutio
     """
     note_traced("collision")
     close = geometry.valid & (geometry.distance < distance_limit)
+    # Equal masses share the impulse; a fixed partner takes none of it.
+    share = jnp.where(gather(moving, geometry), 0.5, 1.0) * (1.0 + restitution)
+    u_i, _, dv = _approach_impulses(velocity, geometry, close, share)
+    return jnp.where(own(moving, geometry)[:, None], u_i + dv, u_i)
+
+
+def _approach_impulses(velocity, geometry: PairGeometry, contact, share):
+    """``(u_i [rows, dim], unit normals i -> j, dv [rows, dim])``: ``dv`` removes ``share`` times the
+    approach speed of every ``contact`` pair that closes in, along the pair's normal."""
     dim = velocity.shape[-1]
     # one coordinate at a time on [rows, k] arrays (faster on the CPU than a trailing dim of 2-3)
     normal = [geometry.displacement[..., d] / geometry.distance for d in range(dim)]  # i -> j
     u_i = own(velocity, geometry)
     approach = sum((u_i[:, d, None] - gather(velocity[:, d], geometry)) * normal[d]
                    for d in range(dim))  # > 0: closing in
-    moving_j = gather(moving, geometry)
-    # Equal masses share the impulse; a fixed partner takes none of it.
-    share = jnp.where(moving_j, 0.5, 1.0) * (1.0 + restitution)
-    impulse = jnp.where(close & (approach > 0), share * approach, 0.0)
+    impulse = jnp.where(contact & (approach > 0), share * approach, 0.0)
     dv = -jnp.stack([slot_sum(impulse * normal[d]) for d in range(dim)], axis=-1)
-    return jnp.where(own(moving, geometry)[:, None], u_i + dv, u_i)
+    return u_i, normal, dv
 
 
 def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -> tuple[jax.Array, jax.Array]:
@@ -69,14 +75,9 @@ def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -
     static_j = gather(static, geometry)
     contact = (geometry.valid & own(solid, geometry)[:, None] & (solid_j | static_j)
                & (geometry.distance < distance_limit))
-    dim = velocity.shape[-1]
-    normal = [geometry.displacement[..., d] / geometry.distance for d in range(dim)]  # i -> j
-    u_i = own(velocity, geometry)
-    approach = sum((u_i[:, d, None] - gather(velocity[:, d], geometry)) * normal[d] for d in range(dim))
     share = jnp.where(static_j, 1.0, 0.5)
-    impulse = jnp.where(contact & (approach > 0), share * approach, 0.0)
+    _, normal, du = _approach_impulses(velocity, geometry, contact, share)  # restitution 0
     overlap = jnp.where(contact, 0.5 * share * (distance_limit - geometry.distance), 0.0)
-    du = -jnp.stack([slot_sum(impulse * normal[d]) for d in range(dim)], axis=-1)
-    dr = -jnp.stack([slot_sum(overlap * normal[d]) for d in range(dim)], axis=-1)
+    dr = -jnp.stack([slot_sum(overlap * normal[d]) for d in range(velocity.shape[-1])], axis=-1)
     solid_rows = own(solid, geometry)[:, None]
     return jnp.where(solid_rows, dr, 0.0), jnp.where(solid_rows, du, 0.0)
