@@ -62,21 +62,3 @@ def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"
     return str(v)
-
-
-def parse_settings(settings):
-    """``["name=value", ...]`` → options: integers, floats, ``true``/``false`` as booleans, else strings."""
-    out = {}
-    for item in settings:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r}: expected NAME=VALUE")
-        lowered = value.lower()
-        if lowered in ("true", "false"):
-            out[key] = lowered == "true"
-        else:
-            try:
-                out[key] = int(value) if value.lstrip("-").isdigit() else float(value)
-            except ValueError:
-                out[key] = value
-    return out

@@ -22,6 +22,7 @@ import numpy as np
 import jaxmps
 from jaxmps import observables as ob
 from jaxmps.calibrate import perturbed_positions
+from jaxmps.cli import parse_sets
 from jaxmps.neighbors import make_neighbor_search
 from jaxmps.rollout import default_vmap_width, make_batch_runner, make_rollout
 
@@ -92,7 +93,7 @@ def main():
         name, options, t_end = "repose", dict(l0=0.01, width=0.12, height=0.12, floor_length=0.8), 1.5
     else:
         name, options, t_end = "dam-break", dict(material="solid", l0=0.005), 2.0
-    options.update(common.parse_settings(args.set))
+    options.update(parse_sets(name, args.set))
     frictions = args.frictions.split(",")
     name_out = args.name or ("repose_angle" + ("_quick" if args.quick else "")
                              + ("" if args.stage == "implicit" else "_" + args.stage))

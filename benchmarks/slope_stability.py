@@ -21,9 +21,10 @@ import numpy as np
 import jaxmps
 from jaxmps import observables as ob
 from jaxmps.neighbors import make_neighbor_search
+from jaxmps.cli import parse_sets
 from jaxmps.rollout import make_rollout
 
-from common import parse_settings, write
+from common import write
 
 
 def run(stages, slopes, mus, l0, height, t_end, options=None):
@@ -70,7 +71,7 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="scene or solver option for every heap (repeatable), e.g. hard_core_ratio=0.9")
     args = ap.parse_args()
-    options = parse_settings(args.set)
+    options = parse_sets("slope", args.set)
     stages, slopes, mus, height = args.stages.split(","), [10, 20, 30, 40], [0.2, 0.4, 0.8], 0.08
     rows = run(stages, slopes, mus, args.l0, height, args.t_end, options)
     header = ["friction solve", "μ", "tan⁻¹ μ (deg)"] + [f"{s}° slope" for s in slopes]
