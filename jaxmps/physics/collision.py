@@ -79,5 +79,4 @@ def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -
     _, normal, du = _approach_impulses(velocity, geometry, contact, share)  # restitution 0
     overlap = jnp.where(contact, 0.5 * share * (distance_limit - geometry.distance), 0.0)
     dr = -jnp.stack([slot_sum(overlap * normal[d]) for d in range(velocity.shape[-1])], axis=-1)
-    solid_rows = own(solid, geometry)[:, None]
-    return jnp.where(solid_rows, dr, 0.0), jnp.where(solid_rows, du, 0.0)
+    return dr, du  # zero on every row that is not solid: only solid rows have contacts
