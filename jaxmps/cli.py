@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--float64", action="store_true", help="run in double precision")
     run.add_argument("--resume", action="store_true", help="continue the killed or stopped run in --out from its "
                      "checkpoint (same scene and options; a larger --t-end extends it)")
+    run.add_argument("--max-dt-halvings", type=int, default=0, metavar="N",
+                     help="re-run a chunk that breaks the Courant limit (or goes non-finite) at half the time step, "
+                     "down to dt/2^N, and double it again once the flow allows (default 0: a fixed time step)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-pictures", action="store_true", help="skip the PNG snapshots")
 
@@ -169,7 +172,8 @@ def _cmd_run(args) -> int:
     print(f"jaxmps: {scene.name}, {scene.state.n_particles} particles, dt = {float(scene.params.dt):.3g} s -> {out}")
     try:
         summary = run_and_record(scene, out, args.t_end, args.frame_dt, progress=not args.no_progress,
-                                 pictures=not args.no_pictures, resume=args.resume)
+                                 pictures=not args.no_pictures, resume=args.resume,
+                                 max_dt_halvings=args.max_dt_halvings)
     except FileNotFoundError as e:
         print(f"jaxmps: error: {e}", file=sys.stderr)
         return 2

@@ -92,14 +92,17 @@ def machine_info() -> dict:
 
 def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float | None = None, *,
                    progress: bool = True, pictures: bool = True, frames_per_chunk: int = 10,
-                   resume: bool = False, checkpoints: bool = True) -> dict:
+                   resume: bool = False, checkpoints: bool = True, max_dt_halvings: int = 0) -> dict:
     """Runs ``scene`` and writes ``trajectory.h5``, ``trajectory.xdmf``, ``summary.json`` and PNGs into ``out_dir``.
 
     A run that fails halfway keeps every good frame on disk and writes a summary whose
     ``status`` is ``"failed"`` with the error message; the error is then re-raised.
     With ``checkpoints``, ``checkpoint.npz`` is rewritten after every chunk; ``resume``
     continues a killed run in ``out_dir`` from it (same scene and settings; a larger
-    ``t_end`` extends the run), producing the same trajectory as an uninterrupted run.
+    ``t_end`` extends the run), producing the same trajectory as an uninterrupted run
+    (with ``max_dt_halvings``, only where the run was at the scene's time step when it
+    stopped: a resume starts at that step). ``max_dt_halvings``: see
+    :func:`jaxmps.rollout.simulate`.
 
     Returns:
         The summary dict (also in ``summary.json``).
@@ -140,7 +143,7 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         try:
             result = simulate(scene, t_end, frame_dt, writer=writer, progress=progress,
                               frames_per_chunk=frames_per_chunk, start_carry=start_carry, start_frame=start_frame,
-                              on_chunk=on_chunk)
+                              on_chunk=on_chunk, max_dt_halvings=max_dt_halvings)
         except SimulationError as e:
             error, result = e, e.result
     if resume and result is not None:
@@ -154,9 +157,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         summary.update(
             steps=result.n_steps, frames=int(len(result.times)), wall_time_s=result.wall_time,
             compile_time_s=result.compile_time, neighbor_reallocations=result.reallocations,
-            timed_steps=result.timed_steps,
-            wall_per_simulated_second=(result.wall_time / (result.timed_steps * float(scene.params.dt))
-                                       if result.timed_steps else None),
+            timed_steps=result.timed_steps, dt_halvings=result.dt_halvings,
+            wall_per_simulated_second=result.wall_time / result.timed_time if result.timed_time else None,
             diagnostics=dict(
                 cg_iterations_mean=float(np.mean(d["cg_iterations_mean"])) if len(result.times) else None,
                 cg_iterations_max=int(np.max(d["cg_iterations_max"])) if len(result.times) else None,

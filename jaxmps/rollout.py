@@ -9,7 +9,8 @@ Two layers:
 * :func:`simulate` — the host driver: checks the bits once per chunk, re-runs a
   chunk whose neighbour list overflowed with a larger list (from the chunk's saved
   start state), stops with :class:`SimulationError` on a non-finite state or a
-  Courant violation after writing every good frame, and shows progress.
+  Courant violation after writing every good frame (or, with ``max_dt_halvings``,
+  re-runs that chunk at half the time step first), and shows progress.
 
 :func:`make_rollout` is the differentiable form used by ``jvp``/``grad``/``vmap``:
 a fixed number of steps with a fixed neighbour capacity, checkpointed per chunk.
@@ -269,6 +270,9 @@ class RunResult:
         stopped_early: the run stopped at ``stop_when``.
         timed_steps: steps taken in the chunks ``wall_time`` covers; the cost of a step is
             ``wall_time / timed_steps``.
+        timed_time: simulated seconds those chunks covered (``timed_steps × dt`` at a fixed
+            time step); the cost per simulated second is ``wall_time / timed_time``.
+        dt_halvings: chunks re-run at half the time step (``max_dt_halvings``).
     """
 
     state: object
@@ -281,6 +285,8 @@ class RunResult:
     reallocations: int
     stopped_early: bool = False
     timed_steps: int = 0
+    timed_time: float = 0.0
+    dt_halvings: int = 0
 
 
 # The call signatures each chunk runner has compiled for, so that a chunk that compiles is timed as
@@ -302,7 +308,7 @@ def _first_call(run, carry) -> bool:
 def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_chunk: int = 10, writer=None,
              progress: bool = True, keep_frames: bool = True, stop_when: Callable | None = None,
              start_carry: Carry | None = None, start_frame: int = 0, on_chunk: Callable | None = None,
-             capacity_multiplier: float = 1.3) -> RunResult:
+             capacity_multiplier: float = 1.3, max_dt_halvings: int = 0) -> RunResult:
     """Runs ``scene`` to ``t_end`` seconds on the host driver.
 
     Args:
@@ -321,9 +327,17 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             (checkpointing).
         capacity_multiplier: neighbour-list head-room at allocation (overflow beyond it
             reallocates and re-runs the chunk).
+        max_dt_halvings: a chunk that breaks the Courant limit or goes non-finite is
+            re-run from its start at half the time step (twice the steps per frame, so
+            frames stay ``frame_dt`` apart), down to ``dt / 2**max_dt_halvings``; after a
+            chunk whose Courant number stayed under 40 % of ``spec.courant_max`` the step
+            doubles again, never above the scene's ``dt``. 0 (default): a fixed time step.
+            Each time step compiles its own chunk once. The time step of every frame is
+            in ``diagnostics["dt"]``.
 
     Raises:
-        SimulationError: the state became non-finite or broke the Courant limit.
+        SimulationError: the state became non-finite or broke the Courant limit (at the
+            smallest time step allowed).
     """
     spec, params = scene.spec, scene.params
     dt = float(params.dt)
@@ -332,21 +346,27 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
     frame_dt = t_end / 50 if frame_dt is None else frame_dt
     if not (math.isfinite(frame_dt) and frame_dt > 0):
         raise ValueError(f"frame_dt={frame_dt!r} s: must be a positive finite time")
+    if not (isinstance(max_dt_halvings, int) and 0 <= max_dt_halvings <= 16):
+        raise ValueError(f"max_dt_halvings={max_dt_halvings!r}: must be an integer in [0, 16] (0: a fixed time step)")
     steps_per_frame = max(1, int(round(frame_dt / dt)))
     total_frames = max(1, int(math.ceil(t_end / (steps_per_frame * dt) - 1e-9)))
     fpc = _chunking(total_frames - start_frame, frames_per_chunk) if total_frames > start_frame else 1
 
     search = _cached_search(spec, capacity_multiplier)
     state = scene.state if start_carry is None else start_carry.state
-    def runner(n):
-        return _cached_runner(spec, capacity_multiplier, steps_per_frame, n)
+    def runner(n, level):
+        return _cached_runner(spec, capacity_multiplier, steps_per_frame << level, n)
+
+    def level_params(level):
+        return params if level == 0 else params.replace(dt=params.dt / 2**level)
 
     if start_carry is None:
         carry = init_carry(state, search.allocate(state.position))
     else:
         carry = start_carry
     all_times, all_frames, all_diag = [], [], []
-    reallocations, compile_time, wall_time, timed_steps = 0, 0.0, 0.0, 0
+    reallocations, compile_time, wall_time, timed_steps, timed_time = 0, 0.0, 0.0, 0, 0.0
+    level, halvings = 0, 0  # the time step is dt / 2**level
     frame_index = start_frame
     stopped = False
     bar = None
@@ -358,11 +378,11 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
     try:
         while frame_index < total_frames:
             n = min(fpc, total_frames - frame_index)
-            run = runner(n)
+            run = runner(n, level)
             start = carry
             compiles = _first_call(run, start)
             t0 = time.perf_counter()
-            new_carry, frames, diag = run(start, params)
+            new_carry, frames, diag = run(start, level_params(level))
             flags = int(new_carry.flags)
             elapsed = time.perf_counter() - t0
             if compiles:
@@ -379,8 +399,14 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                     raise SimulationError("the neighbour list kept overflowing after 20 reallocations; particles are "
                                           "clustering far beyond the lattice density - reduce dt")
                 continue
+            if flags and not flags & ~(COURANT | NONFINITE) and level < max_dt_halvings:
+                # Re-run the chunk from its saved start at half the time step (a new chunk shape).
+                level, halvings = level + 1, halvings + 1
+                carry = start
+                continue
             if not compiles:
                 timed_steps += int(new_carry.step) - int(start.step)
+                timed_time += n * steps_per_frame * dt
             frames = jax.device_get(frames)
             diag = jax.device_get(diag)
             good = np.ones(n, bool)
@@ -389,6 +415,7 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                 good = np.cumprod(good).astype(bool)
             kept = {k: np.asarray(v)[good] for k, v in frames.items()}
             kept_diag = {f.name: np.asarray(getattr(diag, f.name))[good] for f in dataclasses.fields(diag)}
+            kept_diag["dt"] = np.full(int(good.sum()), dt / 2**level)
             if writer is not None and good.any():
                 writer.write(kept, kept_diag)
             frame_index += int(good.sum())
@@ -397,11 +424,13 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             if keep_frames:
                 all_frames.append({k: v for k, v in kept.items() if k != "time"})
             if flags:
-                err = _error(flags, new_carry, start, frames, good, dt, frame_index)
+                err = _error(flags, new_carry, start, frames, good, dt / 2**level, frame_index, level)
                 err.result = _result(new_carry, all_times, all_frames, all_diag, keep_frames, wall_time,
-                                     compile_time, reallocations, False, timed_steps)
+                                     compile_time, reallocations, False, timed_steps, timed_time, halvings)
                 raise err
             carry = new_carry
+            if level > 0 and float(np.max(kept_diag["courant_max"])) <= 0.4 * spec.courant_max:
+                level -= 1  # doubling the step keeps this chunk's Courant number under 80 % of the limit
             if on_chunk is not None:
                 on_chunk(carry, frame_index)
             if bar is not None:
@@ -409,6 +438,7 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                 escaped = int(kept_diag["n_escaped"][-1]) if len(kept_diag["n_escaped"]) else 0
                 bar.set_postfix_str(f"CG {float(np.mean(kept_diag['cg_iterations_mean'])):.0f} it, "
                                     f"max|u| {float(np.max(kept_diag['max_speed'])):.2f} m/s"
+                                    + (f", dt/{2**level}" if level else "")
                                     + (f", {escaped} escaped" if escaped else ""))
                 bar.refresh()
             if stop_when is not None and stop_when(carry.state, np.concatenate(all_times), _stack(all_diag)):
@@ -418,18 +448,19 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
         if bar is not None:
             bar.close()
     return _result(carry, all_times, all_frames, all_diag, keep_frames, wall_time, compile_time, reallocations,
-                   stopped, timed_steps)
+                   stopped, timed_steps, timed_time, halvings)
 
 
 def _result(carry, all_times, all_frames, all_diag, keep_frames, wall_time, compile_time, reallocations, stopped,
-            timed_steps):
+            timed_steps, timed_time, halvings):
     times = np.concatenate(all_times) if all_times else np.zeros(0)
     frames_out = None
     if keep_frames and all_frames:
         frames_out = {k: np.concatenate([f[k] for f in all_frames]) for k in all_frames[0]}
     return RunResult(state=jax.device_get(carry.state), times=times, frames=frames_out, diagnostics=_stack(all_diag),
                      n_steps=int(carry.step), wall_time=wall_time, compile_time=compile_time,
-                     reallocations=reallocations, stopped_early=stopped, timed_steps=timed_steps)
+                     reallocations=reallocations, stopped_early=stopped, timed_steps=timed_steps,
+                     timed_time=timed_time, dt_halvings=halvings)
 
 
 def _stack(diags):
@@ -438,10 +469,11 @@ def _stack(diags):
     return {k: np.concatenate([d[k] for d in diags]) for k in diags[0]}
 
 
-def _error(flags, carry, start, frames, good, dt, frames_written):
+def _error(flags, carry, start, frames, good, dt, frames_written, level=0):
+    """The :class:`SimulationError` of a chunk that raised ``flags``, run from ``start`` at time step ``dt``."""
     reasons = [msg for bit, msg in ERROR_MESSAGES.items() if flags & bit and bit != NEIGHBOR_OVERFLOW]
     step = int(carry.first_error_step)
-    t = step * dt
+    t = float(start.state.time) + (step - int(start.step)) * dt
     where = ""
     bad_frame = int(np.argmin(good)) if not good.all() else len(good) - 1
     pos = np.asarray(frames["position"][bad_frame])
@@ -458,5 +490,8 @@ def _error(flags, carry, start, frames, good, dt, frames_written):
         i = int(np.argmax(speed))
         where = f"; the fastest particle was {i} at {pos[i].round(4).tolist()} ({speed[i]:.3g} m/s)"
     hint = " Reduce dt (or --dt), or check the scene for overlapping or escaping particles."
+    if level:
+        hint = (f" This was at dt = {dt:.4g} s, after {level} halving(s) of the scene's time step (max_dt_halvings);"
+                " check the scene for overlapping or escaping particles.")
     return SimulationError(f"run stopped at t = {t:.5g} s (step {step}): {' and '.join(reasons)}{where}. "
                            f"{frames_written} good frame(s) were kept.{hint}", time=t, frames_written=frames_written)

@@ -42,6 +42,40 @@ def test_courant_violation_stops_with_when_and_where_and_keeps_frames():
     assert kept.times[-1] <= e.value.time + 1e-9
 
 
+def test_time_step_halvings_carry_a_run_past_a_courant_violation():
+    # The run that stops above: re-running the offending chunks at dt/2, dt/4, ... gets it to t_end,
+    # with frames still frame_dt apart and every step under the Courant limit.
+    scene = _small_dam()
+    dt = 6e-3
+    fast = scene.__class__(scene.name, scene.state, scene.spec, scene.params.replace(dt=jnp.asarray(dt)), scene.info)
+    writer = ListWriter()
+    result = simulate(fast, t_end=1.0, frame_dt=0.012, frames_per_chunk=5, writer=writer, progress=False,
+                      max_dt_halvings=4)
+    assert result.dt_halvings >= 1
+    np.testing.assert_allclose(np.diff(result.times), 0.012, rtol=1e-3)
+    assert len(result.times) == len(writer.frames) == round(1.0 / 0.012 + 0.5)
+    assert result.times[-1] == pytest.approx(1.008, rel=1e-4)
+    assert float(np.max(result.diagnostics["courant_max"])) <= scene.spec.courant_max
+    steps_taken = result.diagnostics["dt"]
+    assert np.min(steps_taken) < dt and steps_taken[0] == pytest.approx(dt)
+    assert set(np.round(dt / steps_taken).astype(int)) <= {1, 2, 4, 8, 16}
+    # the step count is the frames' steps at their own time step
+    assert result.n_steps == int(np.sum(np.round(0.012 / steps_taken)))
+
+
+def test_time_step_halvings_that_do_not_suffice_stop_with_the_step_they_reached():
+    # NaN gravity: no time step helps; the error names the last one tried
+    scene = _small_dam()
+    bad = scene.__class__(scene.name, scene.state, scene.spec,
+                          scene.params.replace(gravity=jnp.asarray([0.0, jnp.nan])), scene.info)
+    dt = float(scene.params.dt)
+    with pytest.raises(SimulationError, match=rf"non-finite.* at dt = {dt / 4:.4g} s, after 2 halving") as e:
+        simulate(bad, t_end=0.05, progress=False, max_dt_halvings=2)
+    assert e.value.result.dt_halvings == 2
+    with pytest.raises(ValueError, match="max_dt_halvings=-1"):
+        simulate(scene, t_end=1.0, progress=False, max_dt_halvings=-1)
+
+
 def test_non_finite_state_is_reported():
     scene = _small_dam()
     bad = scene.__class__(scene.name, scene.state, scene.spec,
