@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 T_END = 0.27  # T = 3.0 at L = 0.15 m
-BASE = dict(l0=0.005, courant=0.2, cg_tol=1e-5, pressure_source="mixed", float64=False)
+BASE = dict(l0=0.005, courant=0.2, cg_tol=1e-5, pressure_source="mixed", float64=False, max_dt_halvings=0)
 
 
 def grid(quick: bool) -> list[dict]:
@@ -35,11 +35,14 @@ def grid(quick: bool) -> list[dict]:
         ladder = [0.01, 0.0075]
         configs = [dict(BASE, l0=l0) for l0 in ladder]
         configs += [dict(BASE, l0=0.01, courant=c) for c in (0.1, 0.3, 0.4)]
+        configs += [dict(BASE, l0=0.01, courant=c, max_dt_halvings=4) for c in (0.3, 0.4)]
         configs += [dict(BASE, l0=0.01, cg_tol=t) for t in (1e-3, 1e-7)]
         configs += [dict(BASE, l0=0.01, pressure_source="original"), dict(BASE, l0=0.01, float64=True)]
         return configs
     configs = [dict(BASE, l0=l0) for l0 in (0.01, 0.0075, 0.005, 0.0035, 0.0025)]
     configs += [dict(BASE, courant=c) for c in (0.1, 0.3, 0.4)]
+    # the same time steps, halved for the chunks that would break the Courant limit (at the far wall)
+    configs += [dict(BASE, courant=c, max_dt_halvings=4) for c in (0.3, 0.4)]
     configs += [dict(BASE, cg_tol=t) for t in (1e-3, 1e-4, 1e-6, 1e-7, 1e-8)]
     configs += [dict(BASE, cg_tol=t, float64=True) for t in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)]
     configs += [dict(BASE, pressure_source="original"), dict(BASE, pressure_source="original", courant=0.1)]
@@ -54,10 +57,10 @@ def worker(config: dict) -> dict:
     l0 = config["l0"]
     probe = jaxmps.build_scene("dam-break", l0=l0)
     dt = config["courant"] * l0 / probe.info["speed_scale"] * (1 - 1e-6)  # C = 0.4 sits on the input limit
-    r = dam_break.run(l0, T_END, config["float64"], dt=dt, cg_tol=config["cg_tol"],
-                      pressure_source=config["pressure_source"])
+    r = dam_break.run(l0, T_END, config["float64"], max_dt_halvings=config.get("max_dt_halvings", 0), dt=dt,
+                      cg_tol=config["cg_tol"], pressure_source=config["pressure_source"])
     front = r["front"]
-    return dict(config, dt=dt, particles=r["particles"], steps=r["steps"],
+    return dict(config, dt=dt, particles=r["particles"], steps=r["steps"], dt_halvings=r["dt_halvings"],
                 error=r["error"].splitlines()[0] if r["error"] else None,
                 wall_s=r["wall_s_after_compile"] + r["compile_s"], compile_s=r["compile_s"], simulated_s=r["simulated_s"],
                 cg_iterations_mean=r["cg_iterations_mean"],
@@ -89,12 +92,14 @@ def self_convergence(runs: list[dict]) -> dict:
 
 
 def _is_ladder(r):
-    return all(r[k] == BASE[k] for k in ("courant", "cg_tol", "pressure_source", "float64"))
+    return all(r.get(k, 0) == BASE[k] for k in ("courant", "cg_tol", "pressure_source", "float64", "max_dt_halvings"))
 
 
 def label(r: dict) -> str:
     parts = [f"l0={r['l0'] * 1e3:g}mm", f"C={r['courant']}", f"tol={r['cg_tol']:.0e}",
              r["pressure_source"], "f64" if r["float64"] else "f32"]
+    if r.get("max_dt_halvings"):
+        parts.append(f"halvings<={r['max_dt_halvings']}")
     return " ".join(parts)
 
 
@@ -129,7 +134,8 @@ def main():
     # <= 1e-5, either precision, at the base resolution, Courant number and source) scatter by this
     # much near the far wall. Differences below it are not resolved by this metric.
     same = [r["front_error_ko_mps"] for r in ok if r["cg_tol"] <= 1e-5 and r["l0"] == BASE["l0"]
-            and r["courant"] == BASE["courant"] and r["pressure_source"] == BASE["pressure_source"]]
+            and r["courant"] == BASE["courant"] and r["pressure_source"] == BASE["pressure_source"]
+            and not r.get("max_dt_halvings")]
     noise = float(max(same) - min(same)) if len(same) >= 2 else float("nan")
     best = min(r["front_error_ko_mps"] for r in ok)
     within = sorted((r for r in ok if r["front_error_ko_mps"] <= best + (noise if np.isfinite(noise) else 0.0)),

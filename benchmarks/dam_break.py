@@ -1,6 +1,6 @@
 """Dam break at the paper's resolution: surge front against Koshizuka & Oka, cost per simulated second.
 
-    python benchmarks/dam_break.py [--l0 0.005] [--t-end 0.3] [--float64]
+    python benchmarks/dam_break.py [--l0 0.005] [--t-end 0.26] [--float64] [--courant 0.2] [--max-dt-halvings 0]
 
 Writes results/dam_break.json and .md (+ dam_break_front.png).
 """
@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
-def run(l0: float, t_end: float, float64: bool = False, **options):
+def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0, **options):
     import jax
 
     if float64:
@@ -30,7 +30,7 @@ def run(l0: float, t_end: float, float64: bool = False, **options):
 
     scene = jaxmps.build_scene("dam-break", l0=l0, dtype=jnp.float64 if float64 else jnp.float32, **options)
     try:
-        result = simulate(scene, t_end=t_end, frame_dt=0.0025, progress=False)
+        result = simulate(scene, t_end=t_end, frame_dt=0.0025, progress=False, max_dt_halvings=max_dt_halvings)
         error = None
     except SimulationError as e:
         result, error = e.result, str(e)
@@ -39,9 +39,10 @@ def run(l0: float, t_end: float, float64: bool = False, **options):
                                   tank_width=scene.info["tank_size"][0])
     # Chunks that compiled (the first, a shorter last one) are timed apart: cost over the other steps.
     steps_timed = result.timed_steps
-    timed_sim_s = steps_timed * float(scene.params.dt)
+    timed_sim_s = result.timed_time
     return dict(
-        l0=l0, float64=float64, options=options, particles=int(len(kind)), fluid=int((kind == 0).sum()),
+        l0=l0, float64=float64, options=options, max_dt_halvings=max_dt_halvings, dt_halvings=result.dt_halvings,
+        dt_min=float(np.min(result.diagnostics["dt"])) if len(result.times) else None, particles=int(len(kind)), fluid=int((kind == 0).sum()),
         dt=float(scene.params.dt), steps=result.n_steps, simulated_s=float(result.times[-1]) if len(result.times) else 0,
         compile_s=result.compile_time, wall_s_after_compile=result.wall_time,
         steps_timed=steps_timed, wall_per_simulated_second=result.wall_time / max(timed_sim_s, 1e-9),
@@ -57,16 +58,27 @@ def main():
     ap.add_argument("--l0", type=float, default=0.005)
     ap.add_argument("--t-end", type=float, default=0.26)
     ap.add_argument("--float64", action="store_true")
+    ap.add_argument("--courant", type=float, default=None,
+                    help="time step as a Courant number at sqrt(2 g H) (default: the scene's, 0.2)")
+    ap.add_argument("--max-dt-halvings", type=int, default=0, help="see jaxmps.simulate (default 0: fixed dt)")
+    ap.add_argument("--name", default="dam_break", help="results file stem")
     args = ap.parse_args()
-    r = run(args.l0, args.t_end, args.float64)
+    options = {}
+    if args.courant is not None:
+        import jaxmps
+
+        options["dt"] = args.courant * args.l0 / jaxmps.build_scene("dam-break", l0=args.l0).info["speed_scale"] * (1 - 1e-6)
+    r = run(args.l0, args.t_end, args.float64, max_dt_halvings=args.max_dt_halvings, **options)
     ko = r["front"]["vs_koshizuka_oka_mps"]
     rows = [[r["l0"], r["particles"], r["dt"], r["ms_per_step"], r["wall_per_simulated_second"],
              r["compile_s"], r["cg_iterations_mean"], ko["mean_abs"],
              r["front"]["vs_martin_moyce"]["rms_relative"], r["front"]["vs_koshizuka_oka_experiment"]["rms_relative"]]]
     notes = ("Front Z = x/L (L = 0.15 m) against T = t sqrt(2g/L); mean |dZ| against Koshizuka & Oka's MPS curve over "
              "T in [0.4, 2.9]; RMS relative error against the experiments over T in [0.4, 3.0]. "
+             + (f"Time step halvings (max {r['max_dt_halvings']}): {r['dt_halvings']}, smallest dt {r['dt_min']:.4g} s. "
+                if r["max_dt_halvings"] else "")
              + (f"Run error: {r['error']}" if r["error"] else ""))
-    common.write("dam_break", r, ["l0 (m)", "particles", "dt (s)", "ms/step", "wall s per sim s", "compiling chunks (s)",
+    common.write(args.name, r, ["l0 (m)", "particles", "dt (s)", "ms/step", "wall s per sim s", "compiling chunks (s)",
                                   "CG it/step", "mean abs dZ vs K&O MPS", "RMS rel vs Martin-Moyce",
                                   "RMS rel vs K&O exp"], rows, notes)
     import matplotlib
@@ -74,7 +86,7 @@ def main():
     matplotlib.use("Agg")
     from jaxmps.record import front_figure
 
-    front_figure(common.RESULTS / "dam_break_front.png", r["front"])
+    front_figure(common.RESULTS / f"{args.name}_front.png", r["front"])
 
 
 if __name__ == "__main__":

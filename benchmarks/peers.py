@@ -60,12 +60,16 @@ VENVS = {
 # code name -> (venv, driver, extra driver args)
 CODES = {
     "jaxmps": None,
+    # the same scene at Courant 0.3, its chunks that would break the limit at the far wall re-run at dt/2
+    "jaxmps-c0.3-halvings": None,
     "pysph-wcsph": ("pysph", "pysph_driver.py", ["--scheme", "wcsph"]),
     "pysph-sisph": ("pysph", "pysph_driver.py", ["--scheme", "sisph"]),  # dt = 0.125 h / vref (the example's rule)
     "pysph-sisph-dt1e-3": ("pysph", "pysph_driver.py", ["--scheme", "sisph", "--dt", "0.001"]),  # as shipped
     "jax-sph": ("jax-sph", "jaxsph_driver.py", []),
 }
-DEFAULT_CODES = "jaxmps,pysph-wcsph,pysph-sisph,pysph-sisph-dt1e-3,jax-sph"
+DEFAULT_CODES = "jaxmps,jaxmps-c0.3-halvings,pysph-wcsph,pysph-sisph,pysph-sisph-dt1e-3,jax-sph"
+JAXMPS_VARIANTS = {"jaxmps": dict(courant=None, max_dt_halvings=0),
+                   "jaxmps-c0.3-halvings": dict(courant=0.3, max_dt_halvings=4)}
 
 # MPS-Basic (C++, OpenMP) as recorded in ../shared/reference/peers.md (not re-run here)
 MPS_BASIC = {
@@ -150,8 +154,8 @@ def run_one(code: str, l0: float, cores: int, t_end: float, timeout: float, open
     for p in (out, out.with_suffix(".json")):
         p.unlink(missing_ok=True)
     pin, env = core_env(cores)
-    if code == "jaxmps":
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--_jaxmps-worker", "--l0", str(l0),
+    if code in JAXMPS_VARIANTS:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--_jaxmps-worker", code, "--l0", str(l0),
                "--t-end", str(t_end), "--_out", str(out.with_suffix(".json"))]
     else:
         venv, driver, extra = CODES[code]
@@ -188,7 +192,7 @@ def _collect(code, l0, cores, t_end, out, rc, process_s, timeout=float("nan")) -
     meta = json.loads(out.with_suffix(".json").read_text())
     res = dict(meta, driver_code=meta.get("code"))
     res.update(base)
-    if code == "jaxmps":
+    if code in JAXMPS_VARIANTS:
         return res
     res["openmp"] = bool(meta.get("openmp", False))
     # peers: front from the saved fluid positions with jaxmps's own definition
@@ -205,11 +209,18 @@ def _collect(code, l0, cores, t_end, out, rc, process_s, timeout=float("nan")) -
     return res
 
 
-def jaxmps_worker(l0: float, t_end: float, out: str):
+def jaxmps_worker(code: str, l0: float, t_end: float, out: str):
     import dam_break
 
-    r = dam_break.run(l0, t_end)
-    r.update(code="jaxmps", total=r["particles"], loop_s=r["wall_s_after_compile"],
+    variant = JAXMPS_VARIANTS[code]
+    options = {}
+    if variant["courant"] is not None:
+        import jaxmps
+
+        speed = jaxmps.build_scene("dam-break", l0=l0).info["speed_scale"]
+        options["dt"] = variant["courant"] * l0 / speed * (1 - 1e-6)
+    r = dam_break.run(l0, t_end, max_dt_halvings=variant["max_dt_halvings"], **options)
+    r.update(code=code, total=r["particles"], loop_s=r["wall_s_after_compile"],
              particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3),
              startup_excluded="chunks that compiled (the first, a shorter last one) excluded",
              status="ok" if not r["error"] else f"crashed: {r['error']}"[:200],
@@ -283,12 +294,14 @@ def summarize(results: list[dict], recorded: list[dict]) -> dict:
 
     out = dict(per_run={}, targets={})
     keys = sorted({(r["l0"], r["cores"]) for r in results}, key=lambda k: (-k[0], -k[1]))
-    for l0, c in keys:
-        j = find("jaxmps", l0, c)
+    for (l0, c), variant in ((k, v) for k in keys for v in JAXMPS_VARIANTS):
+        j = find(variant, l0, c)
         if not completed(j):
             continue
         jw, jfront = wall(j), front_errors(j)[0]
-        peers = [r for r in results if r["code"] != "jaxmps" and r["l0"] == l0 and r["cores"] == c and completed(r)]
+        peers = [r for r in results if r["code"] not in JAXMPS_VARIANTS and r["l0"] == l0 and r["cores"] == c
+                 and completed(r)]
+        run_key = f"l0={l0:g},cores={c}" + ("" if variant == "jaxmps" else f",{variant}")
         entry = dict(jaxmps_wall_per_sim_s=jw)
         if peers:
             fastest = min(peers, key=wall)
@@ -304,7 +317,7 @@ def summarize(results: list[dict], recorded: list[dict]) -> dict:
         rec = [r for r in recorded if r["l0"] == l0 and r["cores"] == c]
         if rec:
             entry["speedup_vs_mps_basic_recorded"] = rec[0]["wall_per_simulated_second"] / jw
-        out["per_run"][f"l0={l0:g},cores={c}"] = entry
+        out["per_run"][run_key] = entry
 
         def no_worse(peer_front):
             if not (math.isfinite(jfront) and math.isfinite(peer_front)):
@@ -329,7 +342,7 @@ def summarize(results: list[dict], recorded: list[dict]) -> dict:
             tg["vs_mps_basic_3x"] = dict(**verdict(rec[0]["wall_per_simulated_second"] / jw, 3.0,
                                                    no_worse(front_errors(rec[0])[0])),
                                          note="MPS-Basic figure recorded, not re-run")
-        out["targets"][f"l0={l0:g},cores={c}"] = tg
+        out["targets"][run_key] = tg
     main = out["per_run"].get("l0=0.005,cores=2", {})
     out["speedup_vs_fastest_peer"] = main.get("speedup_vs_fastest_peer", float("nan"))
     return out
@@ -357,12 +370,12 @@ def main():
     ap.add_argument("--keep-other-rows", action="store_true",
                     help="keep the rows of the previous results/peers.json for the sizes and core counts this "
                          "invocation does not run again (marked with the commit and date they ran on)")
-    ap.add_argument("--_jaxmps-worker", action="store_true", dest="worker", help=argparse.SUPPRESS)
+    ap.add_argument("--_jaxmps-worker", dest="worker", help=argparse.SUPPRESS)
     ap.add_argument("--l0", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--_out", dest="out", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        return jaxmps_worker(args.l0, args.t_end, args.out)
+        return jaxmps_worker(args.worker, args.l0, args.t_end, args.out)
 
     sizes = [0.005] if args.quick else [float(s) for s in args.sizes.split(",")]
     cores_list = [2] if args.quick else [int(c) for c in args.cores.split(",")]
@@ -480,6 +493,9 @@ def main():
         "evolution, quintic spline (h = dx, cutoff 3h), 3 wall layers, Tait EoS c0 = 10 sqrt(2gH), CFL 0.25 time "
         "step, artificial viscosity alpha scaled to 0.1 at this c0 (its code hard-codes c = 10), dynamic viscosity "
         "1e-3 Pa s; the loop is jax_sph.simulate's (one jitted step per Python iteration).",
+        "jaxmps: the `dam-break` scene at its defaults (dt from Courant 0.2 at sqrt(2 g H)); jaxmps-c0.3-halvings: "
+        "dt from Courant 0.3, with `max_dt_halvings=4` (a chunk that breaks the Courant limit, at the far wall, is "
+        "re-run at half the step, which doubles back once the flow allows; its dt column is the largest step).",
         "MPS-Basic rows are the figures recorded in shared/reference/peers.md (C++, BiCGSTAB, OpenMP threads), "
         "not re-run; their front errors come from its recorded Z(T) points.",
         *(f"Plan: {n}" for n in plan_notes),
