@@ -107,6 +107,12 @@ class SolverSpec:
             with solids (every granular table was measured with it); ``0``: the per-step
             ``source_gamma`` in every scene. Still water's spurious speed is set by τ, not by dt:
             at a fixed γ, halving dt doubles it (docs/model.md).
+        surface_density_scale: factor on the mixed source's density-deviation term in the rows
+            with a virtual-particle deficit (``free_surface="virtual"``: the free-surface rows),
+            whose ``n < n0`` is the kernel's truncation as much as expansion. 1 (default): the
+            term as in the interior. 0.5 quietens still water at l0 = 1 cm and dt = 1 ms (max
+            spurious speed 3.2-4.3 % of sqrt(gH) against 5.1-6.0 %) but not at dt / 2, and 0
+            makes it far noisier (30 %), so it is not the default (docs/model.md).
         source_relaxation: relaxation coefficient of the original source, ``b = c ρ/dt² (n* - n0)/n0``;
             0.2 is the customary value of published MPS codes (the Koshizuka-lab sample code,
             MPS-Basic). 1.0 is the literal 1996 form, which blows up in the dam break with
@@ -204,6 +210,7 @@ class SolverSpec:
     clamp_negative_pressure: bool = True
     source_gamma: float = 0.01
     source_time: float | None = None
+    surface_density_scale: float = 1.0
     source_relaxation: float = 0.2
     compressibility: float = 0.45e-9
     cg_tol: float = 1e-5
@@ -279,6 +286,9 @@ class SolverSpec:
             fail("source_time", self.source_time, "the density term's relaxation time must be a finite time in s, "
                  "> 0 (the fluid default is 0.01 at l0 = 1 cm), 0 for the per-step source_gamma, or None for the "
                  "default")
+        if not (math.isfinite(self.surface_density_scale) and 0.0 <= self.surface_density_scale <= 2.0):
+            fail("surface_density_scale", self.surface_density_scale, "the factor on the surface rows' density term "
+                 "must lie in [0, 2]; 1 (the default) leaves the term as in the interior")
         if not 0.0 < self.source_relaxation <= 1.0:
             fail("source_relaxation", self.source_relaxation, "must lie in (0, 1]; 0.2 is customary")
         if not self.compressibility >= 0.0:

@@ -258,7 +258,6 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             div_u = (divergence(_pad_rows(u_star, n), geometry, w_gradient, spec.n0_gradient)
                      if spec.pressure_source == "mixed" else None)
             n_source = n_start if spec.pressure_source == "mixed" else n_star
-            b = jnp.where(unknown, pressure_lib.source_term(spec, rho, dt, n_source, div_u), 0.0)
             missing = None
             if spec.free_surface == "virtual":
                 # Deficit below the surface threshold: a continuous function of the neighbourhood, zero
@@ -272,6 +271,12 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                     deficits, kappas = flat_surface_ghost_table(spec.dim, spec.re_laplacian, spec.surface_beta)
                     missing = missing * jnp.interp(missing, jnp.asarray(deficits, missing.dtype),
                                                    jnp.asarray(kappas, missing.dtype))
+            if (spec.pressure_source == "mixed" and spec.free_surface == "virtual"
+                    and spec.surface_density_scale != 1.0):
+                # the surface rows' density deficit is partly the kernel's truncation: a weaker correction there
+                n0 = spec.n0_density
+                n_source = jnp.where(missing > 0, n0 + spec.surface_density_scale * (n_source - n0), n_source)
+            b = jnp.where(unknown, pressure_lib.source_term(spec, rho, dt, n_source, div_u), 0.0)
             system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing, r_star)
             x0 = jnp.where(unknown, state.pressure[:rows], 0.0)
             p, iterations, residual = pressure_lib.solve(spec, spec.cg_tol, spec.cg_max_iter, system, b, x0)

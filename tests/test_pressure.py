@@ -150,3 +150,32 @@ def test_source_time_defaults_to_a_spacing_scaled_time_for_fluids_and_per_step_g
     for bad in (-1e-3, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="source_time"):
             fluid.replace(source_time=bad)
+
+
+def test_surface_density_scale_is_checked():
+    fluid = SolverSpec(dim=2, l0=0.01, domain_lo=(0.0, 0.0), domain_hi=(1.0, 1.0))
+    assert fluid.surface_density_scale == 1.0
+    for bad in (-0.1, 2.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="surface_density_scale"):
+            fluid.replace(surface_density_scale=bad)
+
+
+def test_surface_density_scale_acts_on_the_surface_rows_only():
+    # One step of still water from the lattice, full term against the halved one: the source differs in the rows
+    # with a virtual-particle deficit and nowhere else, so the pressure moves most at the surface.
+    import dataclasses
+
+    import jaxmps
+    from jaxmps.rollout import simulate
+
+    base = jaxmps.build_scene("hydrostatic", l0=0.02, width=0.2, height=0.2)
+    runs = {}
+    for scale in (1.0, 0.5):
+        scene = dataclasses.replace(base, spec=base.spec.replace(surface_density_scale=scale))
+        r = simulate(scene, t_end=0.2, frame_dt=0.1, progress=False)
+        runs[scale] = r.frames["pressure"][-1]
+    fluid = np.asarray(base.state.kind) == jaxmps.FLUID
+    y = np.asarray(base.state.position)[fluid, 1]
+    diff = np.abs(runs[1.0] - runs[0.5])[fluid]
+    top, deep = y > y.max() - 1.5 * base.spec.l0, y < y.max() - 4.5 * base.spec.l0
+    assert diff[top].mean() > 0 and diff[top].mean() > diff[deep].mean(), (diff[top].mean(), diff[deep].mean())
