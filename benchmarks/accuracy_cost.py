@@ -52,15 +52,12 @@ def grid(quick: bool) -> list[dict]:
 def worker(config: dict) -> dict:
     """One dam-break run in this process (``dam_break.run``); returns its cost and front errors."""
     import dam_break
-    import jaxmps
 
     l0 = config["l0"]
-    probe = jaxmps.build_scene("dam-break", l0=l0)
-    dt = config["courant"] * l0 / probe.info["speed_scale"] * (1 - 1e-6)  # C = 0.4 sits on the input limit
-    r = dam_break.run(l0, T_END, config["float64"], max_dt_halvings=config.get("max_dt_halvings", 0), dt=dt,
-                      cg_tol=config["cg_tol"], pressure_source=config["pressure_source"])
+    r = dam_break.run(l0, T_END, config["float64"], max_dt_halvings=config.get("max_dt_halvings", 0),
+                      courant=config["courant"], cg_tol=config["cg_tol"], pressure_source=config["pressure_source"])
     front = r["front"]
-    return dict(config, dt=dt, particles=r["particles"], steps=r["steps"], dt_halvings=r["dt_halvings"],
+    return dict(config, dt=r["dt"], particles=r["particles"], steps=r["steps"], dt_halvings=r["dt_halvings"],
                 error=r["error"].splitlines()[0] if r["error"] else None,
                 wall_s=r["wall_s_after_compile"] + r["compile_s"], compile_s=r["compile_s"], simulated_s=r["simulated_s"],
                 cg_iterations_mean=r["cg_iterations_mean"],

@@ -17,7 +17,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
-def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0, **options):
+def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0, courant: float | None = None,
+        **options):
+    """One dam break; ``courant`` sets dt as a Courant number at the scene's speed scale sqrt(2 g H)."""
     import jax
 
     if float64:
@@ -28,6 +30,8 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
     from jaxmps import observables as obs
     from jaxmps.rollout import SimulationError, simulate
 
+    if courant is not None:  # (1 - 1e-6): Courant 0.4 sits on the input limit
+        options["dt"] = courant * l0 / jaxmps.build_scene("dam-break", l0=l0).info["speed_scale"] * (1 - 1e-6)
     scene = jaxmps.build_scene("dam-break", l0=l0, dtype=jnp.float64 if float64 else jnp.float32, **options)
     try:
         result = simulate(scene, t_end=t_end, frame_dt=0.0025, progress=False, max_dt_halvings=max_dt_halvings)
@@ -42,7 +46,8 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
     timed_sim_s = result.timed_time
     return dict(
         l0=l0, float64=float64, options=options, max_dt_halvings=max_dt_halvings, dt_halvings=result.dt_halvings,
-        dt_min=float(np.min(result.diagnostics["dt"])) if len(result.times) else None, particles=int(len(kind)), fluid=int((kind == 0).sum()),
+        dt_min=float(np.min(result.diagnostics["dt"])) if len(result.times) else None,
+        particles=int(len(kind)), fluid=int((kind == 0).sum()),
         dt=float(scene.params.dt), steps=result.n_steps, simulated_s=float(result.times[-1]) if len(result.times) else 0,
         compile_s=result.compile_time, wall_s_after_compile=result.wall_time,
         steps_timed=steps_timed, wall_per_simulated_second=result.wall_time / max(timed_sim_s, 1e-9),
@@ -63,12 +68,7 @@ def main():
     ap.add_argument("--max-dt-halvings", type=int, default=0, help="see jaxmps.simulate (default 0: fixed dt)")
     ap.add_argument("--name", default="dam_break", help="results file stem")
     args = ap.parse_args()
-    options = {}
-    if args.courant is not None:
-        import jaxmps
-
-        options["dt"] = args.courant * args.l0 / jaxmps.build_scene("dam-break", l0=args.l0).info["speed_scale"] * (1 - 1e-6)
-    r = run(args.l0, args.t_end, args.float64, max_dt_halvings=args.max_dt_halvings, **options)
+    r = run(args.l0, args.t_end, args.float64, max_dt_halvings=args.max_dt_halvings, courant=args.courant)
     ko = r["front"]["vs_koshizuka_oka_mps"]
     rows = [[r["l0"], r["particles"], r["dt"], r["ms_per_step"], r["wall_per_simulated_second"],
              r["compile_s"], r["cg_iterations_mean"], ko["mean_abs"],

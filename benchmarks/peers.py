@@ -212,14 +212,7 @@ def _collect(code, l0, cores, t_end, out, rc, process_s, timeout=float("nan")) -
 def jaxmps_worker(code: str, l0: float, t_end: float, out: str):
     import dam_break
 
-    variant = JAXMPS_VARIANTS[code]
-    options = {}
-    if variant["courant"] is not None:
-        import jaxmps
-
-        speed = jaxmps.build_scene("dam-break", l0=l0).info["speed_scale"]
-        options["dt"] = variant["courant"] * l0 / speed * (1 - 1e-6)
-    r = dam_break.run(l0, t_end, max_dt_halvings=variant["max_dt_halvings"], **options)
+    r = dam_break.run(l0, t_end, **JAXMPS_VARIANTS[code])
     r.update(code=code, total=r["particles"], loop_s=r["wall_s_after_compile"],
              particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3),
              startup_excluded="chunks that compiled (the first, a shorter last one) excluded",

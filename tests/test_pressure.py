@@ -161,7 +161,7 @@ def test_surface_density_scale_is_checked():
 
 
 def test_surface_density_scale_acts_on_the_surface_rows_only():
-    # One step of still water from the lattice, full term against the halved one: the source differs in the rows
+    # 0.2 s of still water from the lattice, full term against the halved one: the source differs in the rows
     # with a virtual-particle deficit and nowhere else, so the pressure moves most at the surface.
     import dataclasses
 
