@@ -32,12 +32,14 @@ QUICK = [
     ("accuracy_cost.py", ["--quick"]),
     ("stability.py", ["--quick"]),
     ("roofline.py", ["--quick"]),
+    ("step_profile.py", ["--repeats", "3"]),
 ]
 FULL = [
     ("dam_break.py", []), ("scaling.py", []), ("still_water.py", ["--t-end", "20"]), ("sweep_throughput.py", []),
     ("scene_skipping.py", []), ("stacking_cost.py", []), ("slope_stability.py", []), ("repose_angle.py", []),
     ("gradient_cost.py", []), ("calibration_baseline.py", []), ("ensemble_size.py", []),
-    ("accuracy_cost.py", []), ("stability.py", []), ("roofline.py", []), ("angle_recovery.py", []),
+    ("accuracy_cost.py", []), ("stability.py", []), ("roofline.py", []), ("step_profile.py", []),
+    ("angle_recovery.py", []),
     ("still_water_options.py", []), ("peers.py", []),
     # the grains' hard core with pairwise friction and no gradient correction (docs/model.md)
     ("repose_angle.py", ["--quick", "--stage", "pairwise", *HARD_CORE, "--name", "repose_angle_quick_pairwise_hard_core"]),

@@ -127,7 +127,8 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
                              f"{spec.cg_preconditioner!r}, {rows} rows) aggregates rows by position; pass "
                              "position=[rows, dim] (the positions the weights were computed at), or use "
                              "cg_preconditioner='jacobi'")
-        multigrid = multigrid_lib.build(pressure_hierarchy(spec), idx, off, diag, unknown, position)
+        with jax.named_scope("multigrid_setup"):
+            multigrid = multigrid_lib.build(pressure_hierarchy(spec), idx, off, diag, unknown, position)
     return PressureSystem(idx=idx, off=off, diagonal=diag, multigrid=multigrid)
 
 
@@ -240,8 +241,9 @@ def solve(spec: SolverSpec, tol: float, max_iter: int, system: PressureSystem, b
     atol = tol * jnp.linalg.norm(b)
     # warm-started, the residual is the small difference of b and A x0, whose terms are ~|D x0|
     term_scale = jnp.linalg.norm(b) + 2.0 * jnp.linalg.norm(system.diagonal * x0)
-    x, k, rnorm = _pcg(functools.partial(apply, system), b, x0, preconditioner(spec, system), atol, max_iter,
-                       term_scale=term_scale)
+    with jax.named_scope("cg"):
+        x, k, rnorm = _pcg(functools.partial(apply, system), b, x0, preconditioner(spec, system), atol, max_iter,
+                           term_scale=term_scale)
     bnorm = jnp.linalg.norm(b)
     rel = jnp.where(bnorm > 0, rnorm / jnp.where(bnorm > 0, bnorm, 1.0), 0.0)
     return x, k, rel

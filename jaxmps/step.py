@@ -207,9 +207,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         position, velocity = state.position[:rows], state.velocity[:rows]
 
         # 1. explicit prediction
-        nbrs = search.update(state.position, nbrs, axis_name)
+        with jax.named_scope("neighbor_list"):
+            nbrs = search.update(state.position, nbrs, axis_name)
         error = jnp.where(overflowed(nbrs), NEIGHBOR_OVERFLOW, 0)
-        geometry0 = pair_geometry(state.position, nbrs.idx, far, rows)
+        with jax.named_scope("pair_geometry"):
+            geometry0 = pair_geometry(state.position, nbrs.idx, far, rows)
         if spec.pressure_source == "mixed":
             # Density deviation at the start of the step (Tanaka & Masunaga 2010): n* would count the
             # divergence of u* a second time.
@@ -225,9 +227,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         full_r_star = jnp.concatenate([r_star, state.position[rows:]])
 
         # 2. collisions at the predicted positions
-        nbrs = search.update(full_r_star, nbrs, axis_name)
+        with jax.named_scope("neighbor_list"):
+            nbrs = search.update(full_r_star, nbrs, axis_name)
         error = error | jnp.where(overflowed(nbrs), NEIGHBOR_OVERFLOW, 0)
-        geometry = pair_geometry(full_r_star, nbrs.idx, far, rows)
+        with jax.named_scope("pair_geometry"):
+            geometry = pair_geometry(full_r_star, nbrs.idx, far, rows)
         if spec.collision_ratio > 0:
             with jax.named_scope("collision"):
                 u_col = collide(_pad_rows(u_star, n), _pad_rows(moving, n), geometry, spec.collision_ratio * l0,
@@ -235,7 +239,8 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 r_star = r_star + dt * (u_col - u_star)
                 u_star = u_col
                 full_r_star = jnp.concatenate([r_star, state.position[rows:]])
-                geometry = pair_geometry(full_r_star, nbrs.idx, far, rows)
+                with jax.named_scope("pair_geometry"):
+                    geometry = pair_geometry(full_r_star, nbrs.idx, far, rows)
 
         # 3. pressure
         with jax.named_scope("pressure"):
