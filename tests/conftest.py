@@ -16,3 +16,22 @@ def x64():
 
 def tolerance(dtype):
     return {np.dtype("float32"): 1e-4, np.dtype("float64"): 1e-10}[np.dtype(dtype)]
+
+
+def pytest_collection_modifyitems(config, items):
+    """Keeps the tests that share a module-scoped fixture of their own module on one xdist worker.
+
+    The test command distributes with ``--dist loadgroup``: tests without a group go to whichever
+    worker is free, and each group goes to one worker. Without the groups, a module fixture (three
+    still-water runs, a settled heap) is computed once on every worker that runs one of its tests:
+    the still-water runs took 96 s and again 92 s in one suite run.
+    """
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        module = item.nodeid.split("::")[0]
+        shares = any(defs and defs[-1].scope != "function" and defs[-1].baseid == module
+                     for defs in info.name2fixturedefs.values())
+        if shares:
+            item.add_marker(pytest.mark.xdist_group(module))
