@@ -41,7 +41,8 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
     kind = np.asarray(scene.state.kind)
     report = obs.dam_break_report(result.times, result.frames["position"], kind, l0, scene.info["column_width"],
                                   tank_width=scene.info["tank_size"][0])
-    # Chunks that compiled (the first, a shorter last one) are timed apart: cost over the other steps.
+    # Chunks that compiled (the first, a shorter last one) are timed apart: cost over the other steps
+    # (NaN when every chunk compiled: too short a t_end has no cost to report).
     steps_timed = result.timed_steps
     timed_sim_s = result.timed_time
     return dict(
@@ -50,8 +51,9 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
         particles=int(len(kind)), fluid=int((kind == 0).sum()),
         dt=float(scene.params.dt), steps=result.n_steps, simulated_s=float(result.times[-1]) if len(result.times) else 0,
         compile_s=result.compile_time, wall_s_after_compile=result.wall_time,
-        steps_timed=steps_timed, wall_per_simulated_second=result.wall_time / max(timed_sim_s, 1e-9),
-        ms_per_step=1e3 * result.wall_time / max(steps_timed, 1),
+        steps_timed=steps_timed,
+        wall_per_simulated_second=result.wall_time / timed_sim_s if steps_timed else float("nan"),
+        ms_per_step=1e3 * result.wall_time / steps_timed if steps_timed else float("nan"),
         cg_iterations_mean=float(np.mean(result.diagnostics["cg_iterations_mean"])),
         cg_iterations_max=int(np.max(result.diagnostics["cg_iterations_max"])),
         front=report, error=error,

@@ -213,12 +213,10 @@ def jaxmps_worker(code: str, l0: float, t_end: float, out: str):
     import dam_break
 
     r = dam_break.run(l0, t_end, **JAXMPS_VARIANTS[code])
-    timed = r["steps_timed"] > 0  # a run of only compiling chunks (too short a t_end) has no cost to report
-    status = "ok" if timed else "no timed chunk: every chunk compiled (raise --t-end)"
-    if not timed:
-        r.update(wall_per_simulated_second=float("nan"), ms_per_step=float("nan"))
+    # a run of only compiling chunks (too short a t_end) has no cost: dam_break.run reports NaN
+    status = "ok" if r["steps_timed"] else "no timed chunk: every chunk compiled (raise --t-end)"
     r.update(code=code, total=r["particles"], loop_s=r["wall_s_after_compile"],
-             particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3) if timed else float("nan"),
+             particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3),
              startup_excluded="chunks that compiled (the first, a shorter last one) excluded",
              status=status if not r["error"] else f"crashed: {r['error']}"[:200],
              xla_flags=os.environ.get("XLA_FLAGS", ""))

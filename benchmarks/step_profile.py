@@ -96,7 +96,8 @@ def main():
                 return (s, nb), (d.cg_iterations, jnp.any(nb.reference_position != reference))
             (s, nb), (iterations, rebuilt) = jax.lax.scan(body, (state, nbrs), None, length=args.steps)
             return s, iterations, rebuilt
-        return jax.jit(run)
+        # compiled once, ahead of time: the same executable is timed and its HLO text read for the scopes
+        return jax.jit(run).lower(state, nbrs).compile()
 
     def best_of(run):
         out = run(state, nbrs)
@@ -113,7 +114,7 @@ def main():
     ms, ms_median, (_, iterations, rebuilt) = best_of(as_run)
     ms_frozen, ms_frozen_median, _ = best_of(frozen_run)
 
-    scopes = _scope_of_ops(as_run.lower(state, nbrs).compile().as_text())
+    scopes = _scope_of_ops(as_run.as_text())
     with tempfile.TemporaryDirectory() as trace_dir:
         jax.block_until_ready(as_run(state, nbrs))
         jax.profiler.start_trace(trace_dir)
