@@ -63,7 +63,7 @@ def _prefix_count(mask: jax.Array) -> jax.Array:
     return jax.lax.fori_loop(0, max(1, (m - 1).bit_length()), double, count)
 
 
-def _rebuild_dense(position: jax.Array, nbrs, cutoff_sq: float):
+def _rebuild_dense(position: jax.Array, nbrs, cutoff_sq: float, n_rows: int | None = None):
     """jax-md's dense rebuild from its cell list, its pair arithmetic written one coordinate at a time.
 
     The same list jax-md's ``update`` builds (same candidates from the 3^d cells around each
@@ -77,8 +77,12 @@ def _rebuild_dense(position: jax.Array, nbrs, cutoff_sq: float):
         position: ``[n, dim]`` box coordinates.
         nbrs: a dense jax-md ``NeighborList`` with a cell list.
         cutoff_sq: squared list radius (interaction cutoff plus skin).
+        n_rows: rebuild only the first ``n_rows`` rows (the particles that own an equation; the
+            trailing dummies only appear as neighbours, see :func:`pair_geometry`). The other rows
+            are left empty (``n``) and do not count towards overflow. ``None``: every row.
     """
     n, dim = position.shape
+    rows = n if n_rows is None else n_rows
     cells = nbrs.cell_list_fn.update(position, nbrs.cell_list_capacity)
     id_buffer = cells.id_buffer  # [cells along dim-1, ..., cells along 0, capacity, 1]
     capacity = id_buffer.shape[dim]
@@ -88,20 +92,22 @@ def _rebuild_dense(position: jax.Array, nbrs, cutoff_sq: float):
     for i in range(1, dim):
         hash_multipliers.append(hash_multipliers[-1] * buffer_shape[dim - i])
     shifts = np.stack(np.meshgrid(*[np.arange(-1, 2)] * dim, indexing="ij"), axis=-1).reshape(-1, dim)  # [3^d, dim]
-    cell = sum(jnp.mod(cells.particle_cell_id[:, d, None] + shifts[None, :, d], cells_per_side[d])
-               * hash_multipliers[d] for d in range(dim))  # [n, 3^d]
-    candidate = id_buffer.reshape(-1, capacity)[cell.reshape(-1)].reshape(n, -1)  # [n, m]
-    real = (candidate < n) & (candidate != jnp.arange(n)[:, None])
+    cell = sum(jnp.mod(cells.particle_cell_id[:rows, d, None] + shifts[None, :, d], cells_per_side[d])
+               * hash_multipliers[d] for d in range(dim))  # [rows, 3^d]
+    candidate = id_buffer.reshape(-1, capacity)[cell.reshape(-1)].reshape(rows, -1)  # [rows, m]
+    real = (candidate < n) & (candidate != jnp.arange(rows)[:, None])
     safe = jnp.where(real, candidate, 0)
-    sq = sum((position[:, d].at[safe].get(mode="promise_in_bounds") - position[:, d, None]) ** 2
+    sq = sum((position[:, d].at[safe].get(mode="promise_in_bounds") - position[:rows, d, None]) ** 2
              for d in range(dim))
     keep = real & (sq < cutoff_sq)
     rank = _prefix_count(keep).astype(jnp.int32)
     k = nbrs.idx.shape[1]
-    slot = jnp.where(keep & (rank <= k), rank - 1, k) + (jnp.arange(n, dtype=jnp.int32) * (k + 1))[:, None]
-    idx = (jnp.full((n * (k + 1),), n, jnp.int32).at[slot.reshape(-1)].set(candidate.reshape(-1),
-                                                                              mode="promise_in_bounds")
-           .reshape(n, k + 1)[:, :k])
+    slot = jnp.where(keep & (rank <= k), rank - 1, k) + (jnp.arange(rows, dtype=jnp.int32) * (k + 1))[:, None]
+    idx = (jnp.full((rows * (k + 1),), n, jnp.int32).at[slot.reshape(-1)].set(candidate.reshape(-1),
+                                                                                 mode="promise_in_bounds")
+           .reshape(rows, k + 1)[:, :k])
+    if rows < n:
+        idx = jnp.concatenate([idx, jnp.full((n - rows, k), n, jnp.int32)])
     error = (nbrs.error.update(partition.PEC.CELL_LIST_OVERFLOW, cells.did_buffer_overflow)
              .update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(rank[:, -1]) > nbrs.max_occupancy))
     return dataclasses.replace(nbrs, idx=idx, reference_position=position, error=error)
@@ -112,10 +118,12 @@ def make_neighbor_search(spec: SolverSpec, capacity_multiplier: float = 1.3,
     """Builds the jax-md neighbour search for ``spec``'s domain and radii.
 
     Args:
-        spec: the static spec (domain, l0, radii, skin).
+        spec: the static spec (domain, l0, radii, skin; ``n_dummy`` trailing dummy particles, whose
+            own rows a rebuild leaves empty: no equation reads them).
         capacity_multiplier: head-room of the dense list over the occupancy seen at allocation.
         coordinatewise_rebuild: rebuild from jax-md's cell list with :func:`_rebuild_dense`
-            (the same list, 3x faster on the CPU); False: jax-md's own ``update``.
+            (the same list in the rows that own an equation, 3x faster on the CPU); False:
+            jax-md's own ``update``, every row.
     """
     lo = jnp.asarray(spec.domain_lo)
     size = jnp.asarray(spec.domain_hi) - lo
@@ -146,7 +154,8 @@ def make_neighbor_search(spec: SolverSpec, capacity_multiplier: float = 1.3,
         if not coordinatewise_rebuild or nbrs.cell_list_fn is None:  # jax-md's all-pairs path in tiny boxes
             return neighbor_fn.update(box_pos, nbrs)
         moved = jnp.any(jnp.sum((box_pos - nbrs.reference_position) ** 2, axis=-1) > half_skin_sq)
-        return jax.lax.cond(moved, lambda: _rebuild_dense(box_pos, nbrs, cutoff_sq), lambda: nbrs)
+        rows = box_pos.shape[0] - spec.n_dummy
+        return jax.lax.cond(moved, lambda: _rebuild_dense(box_pos, nbrs, cutoff_sq, rows), lambda: nbrs)
 
     def update(position, nbrs, axis_name=None):
         box_pos = _box_coordinates(position, lo.astype(position.dtype), size.astype(position.dtype))

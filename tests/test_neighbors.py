@@ -56,24 +56,27 @@ def test_update_after_moves_within_skin_still_covers(seed, moves):
     assert brute_force_pairs(new, spec.cutoff) <= _pairs_from_list(nbrs.idx)
 
 
-def _cloud_spec(dim):
+def _cloud_spec(dim, n_dummy=0):
     # A box of at least three cells a side, so jax-md keeps a cell list (smaller boxes search all pairs).
     side = {2: 0.3, 3: 0.2}[dim]
-    return SolverSpec(dim=dim, l0=0.01, domain_lo=(0.0,) * dim, domain_hi=(side,) * dim), side
+    return SolverSpec(dim=dim, l0=0.01, domain_lo=(0.0,) * dim, domain_hi=(side,) * dim, n_dummy=n_dummy), side
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("n_dummy", [0, 150])
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 10_000), moves=st.sampled_from([0.1, 0.5, 3.0]))
-def test_coordinatewise_rebuild_equals_jax_md(dim, seed, moves):
+def test_coordinatewise_rebuild_equals_jax_md(dim, n_dummy, seed, moves):
     # The rebuild written one coordinate at a time must give jax-md's own list: the same slots in the
     # same order and the same overflow bits, whether nothing moved past half the skin (0.1 l0), the
-    # list is rebuilt (0.5 l0), or the moves overflow it (3 l0 packs particles into corners).
+    # list is rebuilt (0.5 l0), or the moves overflow it (3 l0 packs particles into corners). The
+    # rows of trailing dummies (no equation reads them) are left empty by a rebuild.
     import jax
 
-    spec, side = _cloud_spec(dim)
+    spec, side = _cloud_spec(dim, n_dummy)
     rng = np.random.default_rng(seed)
     pos = rng.uniform(0.0, side, ({2: 600, 3: 1500}[dim], dim)).astype(np.float32)
+    rows = len(pos) - n_dummy
     ours, theirs = make_neighbor_search(spec), make_neighbor_search(spec, coordinatewise_rebuild=False)
     nbrs = ours.allocate(pos)
     assert nbrs.cell_list_fn is not None
@@ -82,11 +85,17 @@ def test_coordinatewise_rebuild_equals_jax_md(dim, seed, moves):
         new = np.where(new > 0.5 * side, side, 0.0).astype(np.float32) * 0.9 + new * 0.1
     a = jax.jit(ours.update)(new, nbrs)
     b = jax.jit(theirs.update)(new, nbrs)
-    np.testing.assert_array_equal(np.asarray(a.idx), np.asarray(b.idx))
+    np.testing.assert_array_equal(np.asarray(a.idx[:rows]), np.asarray(b.idx[:rows]))
+    rebuilt = not np.array_equal(np.asarray(a.reference_position), np.asarray(nbrs.reference_position))
+    if rebuilt and n_dummy:
+        assert (np.asarray(a.idx[rows:]) == len(pos)).all()
+    else:
+        np.testing.assert_array_equal(np.asarray(a.idx[rows:]), np.asarray(b.idx[rows:]))
     assert int(a.error.code) == int(b.error.code)
     assert bool(a.did_buffer_overflow) == (moves == 3.0)
     if moves != 3.0:
-        assert brute_force_pairs(new, spec.cutoff) <= _pairs_from_list(a.idx)
+        truth = {(i, j) for i, j in brute_force_pairs(new, spec.cutoff) if i < rows}
+        assert truth <= _pairs_from_list(a.idx)
 
 
 def test_coordinatewise_rebuild_under_vmap_rebuilds_each_member_as_alone():
