@@ -17,11 +17,21 @@ def machine() -> dict:
     import jax
 
     cpu = platform.processor() or platform.machine()
+    # The model name alone does not tell machines apart ("AMD EPYC" has covered CPU generations that
+    # ran this code 2x apart): add the family, model and L2 size a core.
+    fields = {}
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+            if not line.strip():
+                break  # the first processor only
+        cpu = fields.get("model name", cpu)
+        l2 = Path("/sys/devices/system/cpu/cpu0/cache/index2/size")
+        details = [f"family {fields['cpu family']} model {fields['model']}" if "cpu family" in fields else "",
+                   f"L2 {l2.read_text().strip()}" if l2.exists() else ""]
+        if any(details):
+            cpu += f" ({', '.join(d for d in details if d)})"
     except OSError:
         pass
     try:

@@ -27,8 +27,8 @@ QUICK = [
     ("still_water.py", ["--l0", "0.01", "--t-end", "2", "--width", "0.2", "--height", "0.2"]),
     ("sweep_throughput.py", ["--sizes", "1,4", "--t-end", "0.05"]),
     ("scene_skipping.py", []),
-    ("stacking_cost.py", []),
-    ("slope_stability.py", ["--t-end", "0.2"]),
+    ("stacking_cost.py", ["--scales", "1,2.5"]),  # 3k and 14k particles (full: 3k and 51k)
+    ("slope_stability.py", ["--t-end", "0.2", "--stages", "implicit"]),  # the default friction solve only
     ("accuracy_cost.py", ["--quick"]),
     ("stability.py", ["--quick"]),
     ("roofline.py", ["--quick"]),

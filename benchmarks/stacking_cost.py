@@ -1,6 +1,7 @@
 """Share of the stacking weight (and of each friction solve) in the solid step, at ~2k and ~50k particles.
 
     python benchmarks/stacking_cost.py
+    python benchmarks/stacking_cost.py --scales 1,2.5    # the quick suite's sizes (3k and 14k particles)
 
 The solid dam break (the paper's geometry at l0 = 5 mm, scaled up for the large size). Times, after
 compilation, the O(n log n) stacking weight alone and the whole step with the implicit, the
@@ -61,16 +62,22 @@ def measure(scale, repeat):
 def main():
     import argparse
 
-    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
-    results = [measure(1.0, 20), measure(5.0, 3)]
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scales", default="1,5",
+                    help="comma-separated scale factors of the paper geometry (1: 3,032 particles, 5: 51,032)")
+    args = ap.parse_args()
+    scales = [float(s) for s in args.scales.split(",")]
+    # fewer repeats where a step takes a second or more
+    results = [measure(scale, 20 if scale <= 1.5 else 5 if scale <= 3 else 3) for scale in scales]
+    sizes = ", ".join(f"{s:g}×" for s in scales)
     table = [[r["n_particles"], r["n_solid"], f"{r['stacking_ms']:.2f}", f"{r['step_implicit_ms']:.1f}",
               f"{r['stacking_share_implicit']:.1%}", f"{r['step_pairwise_ms']:.1f}", f"{r['step_viscoplastic_ms']:.1f}"]
              for r in results]
     common.write("stacking_cost", dict(rows=results),
                  ["particles", "solid", "stacking weight (ms)", "step, implicit friction (ms)", "stacking share",
                   "step, pairwise friction (ms)", "step, viscoplastic friction (ms)"], table,
-                 notes="Solid dam break at l0 = 5 mm (paper geometry, and scaled 5× in each direction), one step from "
-                       "rest, timed after compilation; the step includes the CG pressure solve.")
+                 notes=f"Solid dam break at l0 = 5 mm (the paper geometry scaled {sizes} in each direction), one "
+                       "step from rest, timed after compilation; the step includes the CG pressure solve.")
 
 
 if __name__ == "__main__":

@@ -38,6 +38,11 @@ def measure(scene, t_end: float, settle: float, progress: bool = True) -> dict:
     g, rho = 9.81, float(scene.params.rho)
     ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
                                 l0, H, rho, g)
+    # MPS holds p = 0 at the centres of the surface particles, half a spacing below the water's top:
+    # the discrete model's own hydrostatic column is rho g (H - l0/2 - y), first order in l0 off the
+    # continuum's (at the bottom row (H - l0) / (H - l0/2): 0.974 at l0 = 1 cm, H = 0.2 m).
+    ratio_discrete = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled],
+                                         kind, l0, H - 0.5 * l0, rho, g)
     fluid = kind == jaxmps.FLUID
     speed = np.linalg.norm(result.frames["velocity"][settled][:, fluid], axis=-1)
     pos = result.frames["position"][settled][:, fluid]
@@ -47,6 +52,7 @@ def measure(scene, t_end: float, settle: float, progress: bool = True) -> dict:
                 simulated_s=float(result.times[-1]) if len(result.times) else 0.0,
                 particles=int(len(kind)), fluid=int(fluid.sum()), dt=float(scene.params.dt),
                 bottom_pressure_mean=float(ratio.mean()), bottom_pressure_std=float(ratio.std()),
+                bottom_pressure_mean_vs_discrete_surface=float(ratio_discrete.mean()),
                 spurious_speed_max=float(speed.max()), spurious_speed_rms=float(np.sqrt((speed**2).mean())),
                 spurious_speed_max_over_sqrt_gH=float(speed.max() / ref_speed), wall_penetrations=penetrations,
                 all_finite=bool(np.isfinite(result.frames["position"]).all() and np.isfinite(result.frames["pressure"]).all()),
@@ -58,6 +64,8 @@ def rows_of(data: dict) -> list[list]:
     penetrations = data["wall_penetrations"]
     return [["mean bottom pressure / rho g (H-y)", data["bottom_pressure_mean"], "within 0.98-1.02",
              abs(data["bottom_pressure_mean"] - 1) < 0.02],
+            ["mean bottom pressure / rho g (H-l0/2-y), p = 0 at the surface particles' centres",
+             data["bottom_pressure_mean_vs_discrete_surface"], "(figure)", ""],
             ["std over time / rho g (H-y)", data["bottom_pressure_std"], "< 0.02", data["bottom_pressure_std"] < 0.02],
             ["max spurious speed / sqrt(gH)", data["spurious_speed_max_over_sqrt_gH"], "< 0.01",
              data["spurious_speed_max_over_sqrt_gH"] < 0.01],
