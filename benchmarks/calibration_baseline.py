@@ -14,7 +14,7 @@ Synthetic recovery of μ = 0.35 from the ensemble-mean run-out of the small gran
 Wall times: bisection and Nelder–Mead reuse one compiled objective; Gauss–Newton's include compiling
 its own value and Jacobian (``calibrate`` builds its objective).
 
-    python benchmarks/calibration_baseline.py --angle             # the paper's spacing, ~40 min on 2 cores
+    python benchmarks/calibration_baseline.py --angle             # the paper's spacing, 80 min on 2 cores
     python benchmarks/calibration_baseline.py --angle --l0 0.01   # the tall heap at 1 cm
 
 ``--angle``: the same comparison on the angle loss of ``angle_recovery.py`` — the ensemble-mean soft
