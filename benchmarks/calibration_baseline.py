@@ -1,6 +1,6 @@
 """Gauss–Newton through the rollout against derivative-free baselines, in simulator evaluations.
 
-    python benchmarks/calibration_baseline.py     # about 5 min on 2 cores
+    python benchmarks/calibration_baseline.py     # about 2 min on 2 cores
 
 Synthetic recovery of μ = 0.35 from the ensemble-mean run-out of the small granular collapse
 (l0 = 2 cm, 0.1 × 0.2 m column, 0.3 s, 2 members; the scene of the recovery test), from μ = 0.15 and
