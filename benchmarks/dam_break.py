@@ -18,8 +18,9 @@ import common  # noqa: E402
 
 
 def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0, courant: float | None = None,
-        **options):
-    """One dam break; ``courant`` sets dt as a Courant number at the scene's speed scale sqrt(2 g H)."""
+        adaptive_courant: float | None = None, **options):
+    """One dam break; ``courant`` sets dt as a Courant number at the scene's speed scale sqrt(2 g H)
+    (with ``adaptive_courant``, the cap of the adaptive step)."""
     import jax
 
     if float64:
@@ -34,7 +35,8 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
         options["dt"] = courant * l0 / jaxmps.build_scene("dam-break", l0=l0).info["speed_scale"] * (1 - 1e-6)
     scene = jaxmps.build_scene("dam-break", l0=l0, dtype=jnp.float64 if float64 else jnp.float32, **options)
     try:
-        result = simulate(scene, t_end=t_end, frame_dt=0.0025, progress=False, max_dt_halvings=max_dt_halvings)
+        result = simulate(scene, t_end=t_end, frame_dt=0.0025, progress=False, max_dt_halvings=max_dt_halvings,
+                          adaptive_courant=adaptive_courant)
         error = None
     except SimulationError as e:
         result, error = e.result, str(e)
@@ -47,6 +49,7 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
     timed_sim_s = result.timed_time
     return dict(
         l0=l0, float64=float64, options=options, max_dt_halvings=max_dt_halvings, dt_halvings=result.dt_halvings,
+        adaptive_courant=adaptive_courant,
         dt_min=float(np.min(result.diagnostics["dt"])) if len(result.times) else None,
         particles=int(len(kind)), fluid=int((kind == 0).sum()),
         dt=float(scene.params.dt), steps=result.n_steps, simulated_s=float(result.times[-1]) if len(result.times) else 0,

@@ -62,14 +62,16 @@ CODES = {
     "jaxmps": None,
     # the same scene at Courant 0.3, its chunks that would break the limit at the far wall re-run at dt/2
     "jaxmps-c0.3-halvings": None,
+    "jaxmps-adaptive": None,
     "pysph-wcsph": ("pysph", "pysph_driver.py", ["--scheme", "wcsph"]),
     "pysph-sisph": ("pysph", "pysph_driver.py", ["--scheme", "sisph"]),  # dt = 0.125 h / vref (the example's rule)
     "pysph-sisph-dt1e-3": ("pysph", "pysph_driver.py", ["--scheme", "sisph", "--dt", "0.001"]),  # as shipped
     "jax-sph": ("jax-sph", "jaxsph_driver.py", []),
 }
-DEFAULT_CODES = "jaxmps,jaxmps-c0.3-halvings,pysph-wcsph,pysph-sisph,pysph-sisph-dt1e-3,jax-sph"
+DEFAULT_CODES = "jaxmps,jaxmps-c0.3-halvings,jaxmps-adaptive,pysph-wcsph,pysph-sisph,pysph-sisph-dt1e-3,jax-sph"
 JAXMPS_VARIANTS = {"jaxmps": dict(courant=None, max_dt_halvings=0),
-                   "jaxmps-c0.3-halvings": dict(courant=0.3, max_dt_halvings=4)}
+                   "jaxmps-c0.3-halvings": dict(courant=0.3, max_dt_halvings=4),
+                   "jaxmps-adaptive": dict(courant=0.3, max_dt_halvings=4, adaptive_courant=0.3)}
 
 # MPS-Basic (C++, OpenMP) as recorded in ../shared/reference/peers.md (not re-run here)
 MPS_BASIC = {
@@ -490,7 +492,9 @@ def main():
         "1e-3 Pa s; the loop is jax_sph.simulate's (one jitted step per Python iteration).",
         "jaxmps: the `dam-break` scene at its defaults (dt from Courant 0.2 at sqrt(2 g H)); jaxmps-c0.3-halvings: "
         "dt from Courant 0.3, with `max_dt_halvings=4` (a chunk that breaks the Courant limit, at the far wall, is "
-        "re-run at half the step, which doubles back once the flow allows; its dt column is the largest step).",
+        "re-run at half the step, which lengthens again once the flow allows; its dt column is the largest step); "
+        "jaxmps-adaptive: the same cap and halvings with `adaptive_courant=0.3` (every step chosen from the "
+        "speed so that max|u| dt / l0 = 0.3, at most the cap).",
         "MPS-Basic rows are the figures recorded in shared/reference/peers.md (C++, BiCGSTAB, OpenMP threads), "
         "not re-run; their front errors come from its recorded Z(T) points.",
         *(f"Plan: {n}" for n in plan_notes),

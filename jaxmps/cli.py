@@ -96,7 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
                      "checkpoint (same scene and options; a larger --t-end extends it)")
     run.add_argument("--max-dt-halvings", type=int, default=0, metavar="N",
                      help="re-run a chunk that breaks the Courant limit (or goes non-finite) at half the time step, "
-                     "down to dt/2^N, and double it again once the flow allows (default 0: a fixed time step)")
+                     "down to dt/2^N, and lengthen it again once the flow allows (default 0: a fixed time step)")
+    run.add_argument("--adaptive-courant", type=float, default=None, metavar="C",
+                     help="choose each frame's time step so that max|u| dt / l0 = C (e.g. 0.3), never above the "
+                     "scene's dt (give a larger --dt as the cap) nor below dt/2^N of --max-dt-halvings "
+                     "(default: the fixed dt)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-pictures", action="store_true", help="skip the PNG snapshots")
 
@@ -173,7 +177,7 @@ def _cmd_run(args) -> int:
     try:
         summary = run_and_record(scene, out, args.t_end, args.frame_dt, progress=not args.no_progress,
                                  pictures=not args.no_pictures, resume=args.resume,
-                                 max_dt_halvings=args.max_dt_halvings)
+                                 max_dt_halvings=args.max_dt_halvings, adaptive_courant=args.adaptive_courant)
     except FileNotFoundError as e:
         print(f"jaxmps: error: {e}", file=sys.stderr)
         return 2

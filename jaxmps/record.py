@@ -92,7 +92,8 @@ def machine_info() -> dict:
 
 def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float | None = None, *,
                    progress: bool = True, pictures: bool = True, frames_per_chunk: int = 10,
-                   resume: bool = False, checkpoints: bool = True, max_dt_halvings: int = 0) -> dict:
+                   resume: bool = False, checkpoints: bool = True, max_dt_halvings: int = 0,
+                   adaptive_courant: float | None = None) -> dict:
     """Runs ``scene`` and writes ``trajectory.h5``, ``trajectory.xdmf``, ``summary.json`` and PNGs into ``out_dir``.
 
     A run that fails halfway keeps every good frame on disk and writes a summary whose
@@ -101,8 +102,9 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
     continues a killed run in ``out_dir`` from it (same scene and settings; a larger
     ``t_end`` extends the run), producing the same trajectory as an uninterrupted run
     (with ``max_dt_halvings``, only where the run was at the scene's time step when it
-    stopped: a resume starts at that step). ``max_dt_halvings``: see
-    :func:`jaxmps.rollout.simulate`.
+    stopped: a resume starts at that step; an ``adaptive_courant`` step, chosen from the
+    state at each frame, resumes as it ran). ``max_dt_halvings``, ``adaptive_courant``:
+    see :func:`jaxmps.rollout.simulate`.
 
     Returns:
         The summary dict (also in ``summary.json``).
@@ -133,6 +135,7 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
     kind = np.asarray(scene.state.kind)
     summary = dict(
         scene=scene.name, status="running", t_end=t_end, dt=float(scene.params.dt),
+        max_dt_halvings=max_dt_halvings, adaptive_courant=adaptive_courant,
         particles={name: int((kind == code).sum()) for code, name in KIND_NAMES.items()} | {"total": int(len(kind))},
         spec=dataclasses.asdict(scene.spec), params=scene.params.as_dict(), info=scene.info, machine=machine_info(),
     )
@@ -143,7 +146,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         try:
             result = simulate(scene, t_end, frame_dt, writer=writer, progress=progress,
                               frames_per_chunk=frames_per_chunk, start_carry=start_carry, start_frame=start_frame,
-                              on_chunk=on_chunk, max_dt_halvings=max_dt_halvings)
+                              on_chunk=on_chunk, max_dt_halvings=max_dt_halvings,
+                              adaptive_courant=adaptive_courant)
         except SimulationError as e:
             error, result = e, e.result
     if resume and result is not None:

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .neighbors import NeighborSearch, make_neighbor_search
-from .step import COURANT, ERROR_MESSAGES, NEIGHBOR_OVERFLOW, NONFINITE, StepDiagnostics, make_step
+from .step import COURANT, ERROR_MESSAGES, NEIGHBOR_OVERFLOW, NONFINITE, make_step
 
 
 class SimulationError(RuntimeError):
@@ -96,39 +96,115 @@ def _advance(step_fn, carry: Carry, params, n_steps):
     return jax.lax.scan(body, carry, None, length=n_steps)
 
 
-def _summarise(d: StepDiagnostics) -> FrameDiagnostics:
-    return FrameDiagnostics(
-        cg_iterations_mean=jnp.mean(d.cg_iterations.astype(jnp.float32)),
-        cg_iterations_max=jnp.max(d.cg_iterations),
-        cg_residual_max=jnp.max(d.cg_residual),
-        max_speed=jnp.max(d.max_speed),
-        courant_max=jnp.max(d.courant),
-        max_pressure=jnp.max(d.max_pressure),
-        n_surface=d.n_surface[-1],
-        flags=jnp.bitwise_or.reduce(d.flags),
-        n_escaped=d.n_escaped[-1],
-    )
+def _advance_frame(step_fn, carry: Carry, params, n_steps, courant_target, l0: float, max_steps, adaptive: bool):
+    """One frame's steps as :func:`_advance` does them → ``(carry, FrameDiagnostics, steps taken)``.
+
+    Fixed (``adaptive`` False, a trace-time choice): ``n_steps`` (traced, may be 0) steps of
+    ``params.dt``. Adaptive: the frame's span ``n_steps · params.dt`` is covered by
+    steps chosen one at a time from the state: the step that brings
+    ``(max|u| + |g| dt) dt / l0`` to the target, at most ``params.dt`` and at least
+    ``span / max_steps``, evened out over what is left of the span (the remaining time
+    over the whole number of such steps it needs), so the frame ends on time and no step
+    is a sliver. A loop with a traced trip count: one compiled chunk serves every time
+    step and every chunk length (the host driver's halved steps and padded last chunk).
+    Forward only: :func:`make_rollout` keeps the fixed-length scan that reverse mode needs.
+    """
+    real = carry.state.velocity.dtype
+    zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros((), real)
+    acc = dict(cg_sum=zero_f, cg_max=zero_i, residual=zero_f, speed=zero_f, courant=zero_f, pressure=zero_f,
+               n_surface=zero_i, flags=zero_i, n_escaped=zero_i)
+    dt_max = params.dt
+    span = n_steps.astype(real) * dt_max
+    dt_min = span / jnp.maximum(max_steps, 1).astype(real)
+    gravity = jnp.linalg.norm(params.gravity)
+
+    def step_length(c, remaining):
+        speed = jnp.max(jnp.linalg.norm(c.state.velocity, axis=-1)) + gravity * dt_max
+        wanted = jnp.clip(courant_target * l0 / jnp.maximum(speed, 1e-12), dt_min, dt_max)
+        wanted = jnp.where(jnp.isfinite(wanted), wanted, dt_min)
+        pieces = jnp.maximum(jnp.ceil(remaining / wanted * (1 - 1e-5)), 1.0)
+        return remaining / pieces
+
+    def cond(loop):
+        i, remaining, _, _ = loop
+        if adaptive:
+            return (remaining > 0) & (i < 2 * max_steps + 2)
+        return i < n_steps
+
+    def body(loop):
+        i, remaining, c, a = loop
+        if adaptive:
+            dt = step_length(c, remaining)
+            state, nbrs, d = step_fn(c.state, c.nbrs, params.replace(dt=dt))
+        else:  # params as given: the fixed step's program is the one the step was always compiled to
+            dt = dt_max
+            state, nbrs, d = step_fn(c.state, c.nbrs, params)
+        first = jnp.where((c.first_error_step < 0) & (d.flags != 0), c.step, c.first_error_step)
+        bad = c.flags != 0  # once a bit is raised, freeze the state: later frames repeat the last good one
+        state = jax.tree.map(lambda new, old: jnp.where(bad, old, new), state, c.state)
+        c = Carry(state, nbrs, c.flags | d.flags, c.step + 1, first)
+        a = dict(cg_sum=a["cg_sum"] + d.cg_iterations.astype(real),
+                 cg_max=jnp.maximum(a["cg_max"], d.cg_iterations.astype(jnp.int32)),
+                 residual=jnp.maximum(a["residual"], d.cg_residual.astype(real)),
+                 speed=jnp.maximum(a["speed"], d.max_speed.astype(real)),
+                 courant=jnp.maximum(a["courant"], d.courant.astype(real)),
+                 pressure=jnp.maximum(a["pressure"], d.max_pressure.astype(real)),
+                 n_surface=d.n_surface.astype(jnp.int32), flags=a["flags"] | d.flags.astype(jnp.int32),
+                 n_escaped=d.n_escaped.astype(jnp.int32))
+        # the last piece is exactly what remained, so the span closes at zero
+        remaining = jnp.where(dt >= remaining, 0.0, remaining - dt).astype(real)
+        return i + 1, remaining, c, a
+
+    steps, _, carry, a = jax.lax.while_loop(cond, body, (zero_i, span, carry, acc))
+    diag = FrameDiagnostics(
+        cg_iterations_mean=(a["cg_sum"] / jnp.maximum(steps, 1)).astype(jnp.float32),
+        cg_iterations_max=a["cg_max"], cg_residual_max=a["residual"], max_speed=a["speed"],
+        courant_max=a["courant"], max_pressure=a["pressure"], n_surface=a["n_surface"], flags=a["flags"],
+        n_escaped=a["n_escaped"])
+    return carry, diag, steps
 
 
-def make_chunk_runner(spec, search: NeighborSearch, steps_per_frame: int, frames_per_chunk: int) -> Callable:
-    """``run(carry, params) -> (carry, frames, FrameDiagnostics)``, jitted.
+def make_chunk_runner(spec, search: NeighborSearch, steps_per_frame: int, frames_per_chunk: int,
+                      adaptive: bool = False) -> Callable:
+    """``run(carry, params, frame_steps=None, max_frame_steps=None, courant_target=0.3)``
+    ``-> (carry, frames, FrameDiagnostics)``, jitted.
 
     ``frames`` holds ``position [F, n, dim]``, ``velocity [F, n, dim]``,
-    ``pressure [F, n]`` and ``time [F]`` after every ``steps_per_frame`` steps.
+    ``pressure [F, n]``, ``time [F]``, and the mean ``dt [F]`` and ``steps [F]`` of each
+    frame, one frame after each frame's steps: ``frame_steps`` ``[F]`` int steps of
+    ``params.dt`` (default ``steps_per_frame`` for every frame). With
+    ``adaptive`` each frame covers the same span with steps chosen for ``courant_target`` instead
+    (at most ``params.dt``, at most ``max_frame_steps`` of them; see
+    :func:`_advance_frame`). Step counts, time step and target are data, not part of
+    the compiled program: one compilation runs any time step and any chunk shorter
+    than ``F`` frames (steps 0 for the frames past its end, which repeat the last state).
     """
     step_fn = make_step(spec, search)
+    l0 = float(spec.l0)
 
-    def run(carry: Carry, params):
-        def frame(c, _):
-            c, d = _advance(step_fn, c, params, steps_per_frame)
+    def chunk(carry: Carry, params, frame_steps, max_frame_steps, courant_target):
+        def frame(c, n):
+            c, d, steps = _advance_frame(step_fn, c, params, n, courant_target, l0, max_frame_steps, adaptive)
             s = c.state
-            out = dict(position=s.position, velocity=s.velocity, pressure=s.pressure, time=s.time)
-            return c, (out, _summarise(d))
+            mean_dt = n.astype(params.dt.dtype) * params.dt / jnp.maximum(steps, 1).astype(params.dt.dtype)
+            out = dict(position=s.position, velocity=s.velocity, pressure=s.pressure, time=s.time,
+                       dt=mean_dt, steps=steps)
+            return c, (out, d)
 
-        carry, (frames, diag) = jax.lax.scan(frame, carry, None, length=frames_per_chunk)
+        carry, (frames, diag) = jax.lax.scan(frame, carry, frame_steps)
         return carry, frames, diag
 
-    return jax.jit(run)
+    compiled = jax.jit(chunk)
+    default_steps = np.full(frames_per_chunk, steps_per_frame, np.int32)
+
+    def run(carry: Carry, params, frame_steps=None, max_frame_steps=None, courant_target=0.3):
+        steps = default_steps if frame_steps is None else np.asarray(frame_steps, np.int32)
+        if steps.shape != (frames_per_chunk,):
+            raise ValueError(f"frame_steps has shape {steps.shape}: this runner takes {frames_per_chunk} frames")
+        most = int(steps.max()) if max_frame_steps is None else int(max_frame_steps)
+        return compiled(carry, params, steps, np.int32(most), np.float32(courant_target))
+
+    return run
 
 
 def make_rollout(spec, search: NeighborSearch, n_steps: int, checkpoint_every: int | None = None,
@@ -240,16 +316,10 @@ def _cached_search(spec, capacity_multiplier: float) -> NeighborSearch:
 
 
 @functools.lru_cache(maxsize=64)
-def _cached_runner(spec, capacity_multiplier: float, steps_per_frame: int, frames_per_chunk: int) -> Callable:
-    return make_chunk_runner(spec, _cached_search(spec, capacity_multiplier), steps_per_frame, frames_per_chunk)
-
-
-def _chunking(total_frames: int, target: int) -> int:
-    target = max(1, min(target, total_frames))
-    for size in range(target, max(1, target // 2) - 1, -1):
-        if total_frames % size == 0:
-            return size
-    return target
+def _cached_runner(spec, capacity_multiplier: float, steps_per_frame: int, frames_per_chunk: int,
+                   adaptive: bool = False) -> Callable:
+    return make_chunk_runner(spec, _cached_search(spec, capacity_multiplier), steps_per_frame, frames_per_chunk,
+                             adaptive)
 
 
 @dataclasses.dataclass
@@ -264,8 +334,8 @@ class RunResult:
         diagnostics: dict of ``[F]`` arrays (see :class:`FrameDiagnostics`).
         n_steps: steps taken.
         wall_time: seconds spent stepping in chunks that ran compiled code (``timed_steps`` steps).
-        compile_time: seconds of the chunks that compiled first (the first chunk, a shorter last
-            chunk, a chunk re-run after a neighbour reallocation): compilation plus their steps.
+        compile_time: seconds of the chunks that compiled first (the first chunk, a chunk re-run
+            after a neighbour reallocation): compilation plus their steps.
         reallocations: neighbour-list reallocations after overflow.
         stopped_early: the run stopped at ``stop_when``.
         timed_steps: steps taken in the chunks ``wall_time`` covers; the cost of a step is
@@ -308,7 +378,8 @@ def _first_call(run, carry) -> bool:
 def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_chunk: int = 10, writer=None,
              progress: bool = True, keep_frames: bool = True, stop_when: Callable | None = None,
              start_carry: Carry | None = None, start_frame: int = 0, on_chunk: Callable | None = None,
-             capacity_multiplier: float = 1.3, max_dt_halvings: int = 0) -> RunResult:
+             capacity_multiplier: float = 1.3, max_dt_halvings: int = 0,
+             adaptive_courant: float | None = None) -> RunResult:
     """Runs ``scene`` to ``t_end`` seconds on the host driver.
 
     Args:
@@ -329,11 +400,18 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             reallocates and re-runs the chunk).
         max_dt_halvings: a chunk that breaks the Courant limit or goes non-finite is
             re-run from its start at half the time step (twice the steps per frame, so
-            frames stay ``frame_dt`` apart), down to ``dt / 2**max_dt_halvings``; after a
-            chunk whose Courant number stayed under 40 % of ``spec.courant_max`` the step
-            doubles again, never above the scene's ``dt``. 0 (default): a fixed time step.
-            Each time step compiles its own chunk once. The time step of every frame is
-            in ``diagnostics["dt"]``.
+            frames stay ``frame_dt`` apart), down to ``dt / 2**max_dt_halvings``; after each
+            good chunk at a reduced step the step lengthens to where that chunk's Courant
+            number would have been 60 % of ``spec.courant_max`` (a whole number of steps per
+            frame, at most doubling at once, never above the scene's ``dt``). 0 (default): a
+            fixed time step. Every step length runs the same compiled chunk (the step count
+            is data). The (mean) time step of every frame is in ``diagnostics["dt"]``, its
+            step count in ``diagnostics["steps"]``.
+        adaptive_courant: with a value, each frame's time step is chosen at its start so that
+            ``max|u| dt / l0`` is this number (see :func:`make_chunk_runner`), never above the
+            scene's ``dt`` nor below ``dt / 2**max_dt_halvings``; below ``spec.courant_max``,
+            whose breach still re-runs the chunk at half the step. None (default): the
+            scene's ``dt`` (or its halvings).
 
     Raises:
         SimulationError: the state became non-finite or broke the Courant limit (at the
@@ -346,19 +424,28 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
     frame_dt = t_end / 50 if frame_dt is None else frame_dt
     if not (math.isfinite(frame_dt) and frame_dt > 0):
         raise ValueError(f"frame_dt={frame_dt!r} s: must be a positive finite time")
+    if adaptive_courant is not None and not (0 < adaptive_courant < spec.courant_max):
+        raise ValueError(f"adaptive_courant={adaptive_courant!r}: must lie in (0, spec.courant_max = "
+                         f"{spec.courant_max}), the Courant number at which a step is an error")
     if not (isinstance(max_dt_halvings, int) and 0 <= max_dt_halvings <= 16):
         raise ValueError(f"max_dt_halvings={max_dt_halvings!r}: must be an integer in [0, 16] (0: a fixed time step)")
     steps_per_frame = max(1, int(round(frame_dt / dt)))
     total_frames = max(1, int(math.ceil(t_end / (steps_per_frame * dt) - 1e-9)))
-    fpc = _chunking(total_frames - start_frame, frames_per_chunk) if total_frames > start_frame else 1
+    # One chunk length for the whole run: a shorter last chunk and a halved step are the same compiled
+    # chunk with other step counts (see make_chunk_runner), so a run compiles once per neighbour capacity.
+    fpc = max(1, min(frames_per_chunk, total_frames))
 
     search = _cached_search(spec, capacity_multiplier)
     state = scene.state if start_carry is None else start_carry.state
-    def runner(n, level):
-        return _cached_runner(spec, capacity_multiplier, steps_per_frame << level, n)
+    run = _cached_runner(spec, capacity_multiplier, steps_per_frame, fpc, adaptive_courant is not None)
 
-    def level_params(level):
-        return params if level == 0 else params.replace(dt=params.dt / 2**level)
+    most_steps = steps_per_frame << max_dt_halvings  # the smallest step allowed is dt / 2**max_dt_halvings
+
+    def frame_steps(n, sub):
+        return np.array([sub] * n + [0] * (fpc - n), np.int32)
+
+    def sub_params(sub):  # frames stay steps_per_frame * dt apart: sub steps of dt * steps_per_frame / sub
+        return params if sub == steps_per_frame else params.replace(dt=params.dt * steps_per_frame / sub)
 
     if start_carry is None:
         carry = init_carry(state, search.allocate(state.position))
@@ -366,7 +453,7 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
         carry = start_carry
     all_times, all_frames, all_diag = [], [], []
     reallocations, compile_time, wall_time, timed_steps, timed_time = 0, 0.0, 0.0, 0, 0.0
-    level, halvings = 0, 0  # the time step is dt / 2**level
+    sub, halvings = steps_per_frame, 0  # steps per frame now: the time step is dt * steps_per_frame / sub
     frame_index = start_frame
     stopped = False
     bar = None
@@ -378,11 +465,11 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
     try:
         while frame_index < total_frames:
             n = min(fpc, total_frames - frame_index)
-            run = runner(n, level)
             start = carry
             compiles = _first_call(run, start)
             t0 = time.perf_counter()
-            new_carry, frames, diag = run(start, level_params(level))
+            new_carry, frames, diag = run(start, sub_params(sub), frame_steps(n, sub), most_steps,
+                                         adaptive_courant or 0.0)
             flags = int(new_carry.flags)
             elapsed = time.perf_counter() - t0
             if compiles:
@@ -399,23 +486,25 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                     raise SimulationError("the neighbour list kept overflowing after 20 reallocations; particles are "
                                           "clustering far beyond the lattice density - reduce dt")
                 continue
-            if flags and not flags & ~(COURANT | NONFINITE) and level < max_dt_halvings:
-                # Re-run the chunk from its saved start at half the time step (a new chunk shape).
-                level, halvings = level + 1, halvings + 1
+            if flags and not flags & ~(COURANT | NONFINITE) and sub < most_steps:
+                # Re-run the chunk from its saved start at half the time step (the same compiled chunk).
+                sub, halvings = min(2 * sub, most_steps), halvings + 1
                 carry = start
                 continue
             if not compiles:
                 timed_steps += int(new_carry.step) - int(start.step)
                 timed_time += n * steps_per_frame * dt
-            frames = jax.device_get(frames)
-            diag = jax.device_get(diag)
+            frames = {k: v[:n] for k, v in jax.device_get(frames).items()}  # frames past n are padding
+            frame_dt_taken, frame_steps_taken = frames.pop("dt"), frames.pop("steps")
+            diag = jax.tree.map(lambda v: v[:n], jax.device_get(diag))
             good = np.ones(n, bool)
             if flags:
                 good = np.asarray(diag.flags) == 0
                 good = np.cumprod(good).astype(bool)
             kept = {k: np.asarray(v)[good] for k, v in frames.items()}
             kept_diag = {f.name: np.asarray(getattr(diag, f.name))[good] for f in dataclasses.fields(diag)}
-            kept_diag["dt"] = np.full(int(good.sum()), dt / 2**level)
+            kept_diag["dt"] = np.asarray(frame_dt_taken, np.float64)[good]  # the mean step of each frame
+            kept_diag["steps"] = np.asarray(frame_steps_taken)[good]
             if writer is not None and good.any():
                 writer.write(kept, kept_diag)
             frame_index += int(good.sum())
@@ -424,13 +513,19 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             if keep_frames:
                 all_frames.append({k: v for k, v in kept.items() if k != "time"})
             if flags:
-                err = _error(flags, new_carry, start, frames, good, dt / 2**level, frame_index, level)
+                err = _error(flags, new_carry, start, frames, good, frame_dt_taken, frame_steps_taken, frame_index,
+                             max_dt_halvings if sub > steps_per_frame else 0)
                 err.result = _result(new_carry, all_times, all_frames, all_diag, keep_frames, wall_time,
                                      compile_time, reallocations, False, timed_steps, timed_time, halvings)
                 raise err
             carry = new_carry
-            if level > 0 and float(np.max(kept_diag["courant_max"])) <= 0.4 * spec.courant_max:
-                level -= 1  # doubling the step keeps this chunk's Courant number under 80 % of the limit
+            if sub > steps_per_frame and adaptive_courant:
+                sub = max(steps_per_frame, sub // 2)  # the cap doubles back; the adaptive step does the rest
+            elif sub > steps_per_frame:
+                # Lengthen the step towards the scene's as the flow allows: to where this chunk's
+                # Courant number would have been 60 % of the limit, at most doubling it at once.
+                courant = max(float(np.max(kept_diag["courant_max"])), 1e-12)
+                sub = min(sub, max(steps_per_frame, (sub + 1) // 2, math.ceil(sub * courant / (0.6 * spec.courant_max))))
             if on_chunk is not None:
                 on_chunk(carry, frame_index)
             if bar is not None:
@@ -438,7 +533,8 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                 escaped = int(kept_diag["n_escaped"][-1]) if len(kept_diag["n_escaped"]) else 0
                 bar.set_postfix_str(f"CG {float(np.mean(kept_diag['cg_iterations_mean'])):.0f} it, "
                                     f"max|u| {float(np.max(kept_diag['max_speed'])):.2f} m/s"
-                                    + (f", dt/{2**level}" if level else "")
+                                    + (f", dt {float(kept_diag['dt'][-1]):.3g} s"
+                                       if len(kept_diag["dt"]) and kept_diag["dt"][-1] < dt * (1 - 1e-6) else "")
                                     + (f", {escaped} escaped" if escaped else ""))
                 bar.refresh()
             if stop_when is not None and stop_when(carry.state, np.concatenate(all_times), _stack(all_diag)):
@@ -469,13 +565,17 @@ def _stack(diags):
     return {k: np.concatenate([d[k] for d in diags]) for k in diags[0]}
 
 
-def _error(flags, carry, start, frames, good, dt, frames_written, level=0):
-    """The :class:`SimulationError` of a chunk that raised ``flags``, run from ``start`` at time step ``dt``."""
+def _error(flags, carry, start, frames, good, frame_dts, frame_steps, frames_written, halvings=0):
+    """The :class:`SimulationError` of a chunk that raised ``flags``, run from ``start``; frame ``f`` took
+    ``frame_steps[f]`` steps of ``frame_dts[f]``."""
     reasons = [msg for bit, msg in ERROR_MESSAGES.items() if flags & bit and bit != NEIGHBOR_OVERFLOW]
     step = int(carry.first_error_step)
-    t = float(start.state.time) + (step - int(start.step)) * dt
     where = ""
     bad_frame = int(np.argmin(good)) if not good.all() else len(good) - 1
+    steps_before = int(np.sum(frame_steps[:bad_frame]))
+    dt = float(frame_dts[bad_frame])
+    t = (float(start.state.time) + float(np.sum(np.asarray(frame_steps[:bad_frame]) * np.asarray(frame_dts[:bad_frame])))
+         + (step - int(start.step) - steps_before) * dt)
     pos = np.asarray(frames["position"][bad_frame])
     vel = np.asarray(frames["velocity"][bad_frame])
     nonfinite = ~np.all(np.isfinite(pos), axis=1) | ~np.all(np.isfinite(vel), axis=1)
@@ -490,8 +590,8 @@ def _error(flags, carry, start, frames, good, dt, frames_written, level=0):
         i = int(np.argmax(speed))
         where = f"; the fastest particle was {i} at {pos[i].round(4).tolist()} ({speed[i]:.3g} m/s)"
     hint = " Reduce dt (or --dt), or check the scene for overlapping or escaping particles."
-    if level:
-        hint = (f" This was at dt = {dt:.4g} s, after {level} halving(s) of the scene's time step (max_dt_halvings);"
-                " check the scene for overlapping or escaping particles.")
+    if halvings:
+        hint = (f" This was at dt = {dt:.4g} s, after {halvings} halving(s) of the scene's time step, the smallest "
+                "max_dt_halvings allows; check the scene for overlapping or escaping particles.")
     return SimulationError(f"run stopped at t = {t:.5g} s (step {step}): {' and '.join(reasons)}{where}. "
                            f"{frames_written} good frame(s) were kept.{hint}", time=t, frames_written=frames_written)

@@ -49,18 +49,51 @@ def test_time_step_halvings_carry_a_run_past_a_courant_violation():
     dt = 6e-3
     fast = scene.__class__(scene.name, scene.state, scene.spec, scene.params.replace(dt=jnp.asarray(dt)), scene.info)
     writer = ListWriter()
+    from jaxmps import physics
+
+    physics.traced_terms.clear()
     result = simulate(fast, t_end=1.0, frame_dt=0.012, frames_per_chunk=5, writer=writer, progress=False,
                       max_dt_halvings=4)
     assert result.dt_halvings >= 1
+    assert physics.traced_terms["viscosity"] <= 1  # every step length ran one compiled chunk
     np.testing.assert_allclose(np.diff(result.times), 0.012, rtol=1e-3)
     assert len(result.times) == len(writer.frames) == round(1.0 / 0.012 + 0.5)
     assert result.times[-1] == pytest.approx(1.008, rel=1e-4)
     assert float(np.max(result.diagnostics["courant_max"])) <= scene.spec.courant_max
     steps_taken = result.diagnostics["dt"]
     assert np.min(steps_taken) < dt and steps_taken[0] == pytest.approx(dt)
-    assert set(np.round(dt / steps_taken).astype(int)) <= {1, 2, 4, 8, 16}
+    # a whole number of steps per frame, from the scene's 2 to 2 * 2**4
+    steps_per_frame = 0.012 / steps_taken
+    np.testing.assert_allclose(steps_per_frame, np.round(steps_per_frame), rtol=1e-6)
+    assert np.all((steps_per_frame >= 2 - 1e-6) & (steps_per_frame <= 32 + 1e-6))
     # the step count is the frames' steps at their own time step
     assert result.n_steps == int(np.sum(np.round(0.012 / steps_taken)))
+
+
+def test_adaptive_time_step_holds_the_courant_number_and_keeps_the_frames():
+    # The scene's step as a cap 3x the Courant-0.2 one: fixed, it breaks the limit (the test above);
+    # adaptive at 0.3, every step is chosen from the speed, so no chunk needs re-running.
+    scene = _small_dam()
+    cap = 3 * float(scene.params.dt)
+    fast = scene.__class__(scene.name, scene.state, scene.spec, scene.params.replace(dt=jnp.asarray(cap)), scene.info)
+    from jaxmps import physics
+
+    physics.traced_terms.clear()
+    frame_dt = 4 * cap
+    result = simulate(fast, t_end=0.6, frame_dt=frame_dt, frames_per_chunk=5, progress=False, max_dt_halvings=4,
+                      adaptive_courant=0.3)
+    assert physics.traced_terms["viscosity"] <= 1
+    assert result.dt_halvings == 0
+    np.testing.assert_allclose(np.diff(result.times), frame_dt, rtol=1e-4)
+    courant = result.diagnostics["courant_max"]
+    assert float(np.max(courant)) <= 0.3 * 1.15, float(np.max(courant))
+    # the step follows the flow: the cap while the column starts to fall, shorter once it runs
+    dts = result.diagnostics["dt"]
+    assert dts[0] == pytest.approx(cap, rel=1e-5) and np.min(dts) < 0.6 * cap
+    assert result.n_steps == int(np.sum(result.diagnostics["steps"]))
+    np.testing.assert_allclose(result.diagnostics["steps"] * dts, frame_dt, rtol=1e-4)
+    with pytest.raises(ValueError, match="adaptive_courant=0.6"):
+        simulate(scene, t_end=0.1, progress=False, adaptive_courant=0.6)
 
 
 def test_time_step_halvings_that_do_not_suffice_stop_with_the_step_they_reached():
@@ -104,14 +137,14 @@ def test_second_run_of_a_scene_does_not_recompile():
 
 
 def test_chunks_that_compile_are_timed_apart_from_stepping():
-    # 13 frames in chunks of 5 (the chunking falls back to 5 + 5 + 3): the first and the last chunk
-    # compile; only the middle one is timed as stepping. A second run compiles nothing.
+    # 13 frames in chunks of 5 (5 + 5 + 3, the last one padded with frames of no steps): only the
+    # first chunk compiles; the other two are timed as stepping. A second run compiles nothing.
     # a tank of its own, so that no earlier test compiled its shapes
     scene = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.34, tank_height=0.3)
     dt = float(scene.params.dt)
     first = simulate(scene, t_end=13 * 2 * dt, frame_dt=2 * dt, frames_per_chunk=5, progress=False)
     assert first.n_steps == 26
-    assert first.timed_steps == 10
+    assert first.timed_steps == 16
     assert first.compile_time > 0 and first.wall_time > 0
     again = simulate(scene, t_end=13 * 2 * dt, frame_dt=2 * dt, frames_per_chunk=5, progress=False)
     assert again.timed_steps == again.n_steps == 26
