@@ -43,7 +43,7 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
     kind = np.asarray(scene.state.kind)
     report = obs.dam_break_report(result.times, result.frames["position"], kind, l0, scene.info["column_width"],
                                   tank_width=scene.info["tank_size"][0])
-    # Chunks that compiled (the first, a shorter last one) are timed apart: cost over the other steps
+    # The chunk that compiled (the first; before 85af90b also a shorter last one) is timed apart: cost over the other steps
     # (NaN when every chunk compiled: too short a t_end has no cost to report).
     steps_timed = result.timed_steps
     timed_sim_s = result.timed_time

@@ -219,7 +219,7 @@ def jaxmps_worker(code: str, l0: float, t_end: float, out: str):
     status = "ok" if r["steps_timed"] else "no timed chunk: every chunk compiled (raise --t-end)"
     r.update(code=code, total=r["particles"], loop_s=r["wall_s_after_compile"],
              particle_steps_per_s=r["particles"] / (r["ms_per_step"] / 1e3),
-             startup_excluded="chunks that compiled (the first, a shorter last one) excluded",
+             startup_excluded="the chunk that compiled (the first; before 85af90b also a shorter last one) excluded",
              status=status if not r["error"] else f"crashed: {r['error']}"[:200],
              xla_flags=os.environ.get("XLA_FLAGS", ""))
     Path(out).write_text(json.dumps(r, default=float))
@@ -471,8 +471,8 @@ def main():
         "`observables.dam_break_report` on every code's saved fluid positions); mean |dZ| against Koshizuka & Oka's "
         "MPS curve over T in [0.4, 2.9], RMS relative error against the experiments over T in [0.4, 3.0] (only up to "
         "the T a run reached).",
-        "Wall time per simulated second excludes start-up and compilation: jaxmps's chunks that compile (the first, "
-        "of 10 frames, and a shorter last one) are timed apart (rows kept from invocations before commit a9cd9ab "
+        "Wall time per simulated second excludes start-up and compilation: jaxmps's chunk that compiles (the first, "
+        "of 10 frames; before commit 85af90b also a shorter last one) is timed apart (rows kept from invocations before commit a9cd9ab "
         "counted the last chunk's compilation as stepping); jax-sph after its compile call (one step with dt = 0); PySPH "
         "its solve() only (setup with the Cython build excluded; frame output included). Particle-steps/s counts all "
         "particles (fluid + wall/dummy) each code carries.",
