@@ -407,11 +407,11 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             fixed time step. Every step length runs the same compiled chunk (the step count
             is data). The (mean) time step of every frame is in ``diagnostics["dt"]``, its
             step count in ``diagnostics["steps"]``.
-        adaptive_courant: with a value, each frame's time step is chosen at its start so that
-            ``max|u| dt / l0`` is this number (see :func:`make_chunk_runner`), never above the
-            scene's ``dt`` nor below ``dt / 2**max_dt_halvings``; below ``spec.courant_max``,
-            whose breach still re-runs the chunk at half the step. None (default): the
-            scene's ``dt`` (or its halvings).
+        adaptive_courant: with a value, every step's length is chosen from the state before it
+            so that ``max|u| dt / l0`` is this number (see :func:`_advance_frame`), never above
+            the scene's ``dt`` nor below ``dt / 2**max_dt_halvings``; below ``spec.courant_max``,
+            whose breach still re-runs the chunk at half the cap. Compiles its own chunk (the
+            fixed step's stays as it was). None (default): the scene's ``dt`` (or its halvings).
 
     Raises:
         SimulationError: the state became non-finite or broke the Courant limit (at the
