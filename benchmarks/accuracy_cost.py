@@ -1,7 +1,8 @@
 """Run time against error on the paper's dam break: resolution, Courant number, CG tolerance, source, precision.
 
     python benchmarks/accuracy_cost.py            # full grid (~15-25 min on 2 cores)
-    python benchmarks/accuracy_cost.py --quick    # l0 = 1 and 0.75 cm only, 9 runs (~4 min on 2 cores)
+    python benchmarks/accuracy_cost.py --quick    # l0 = 1 and 0.75 cm only, 11 runs (~4 min on 2 cores)
+    python benchmarks/accuracy_cost.py --ladders  # the resolution ladder at the fixed and the adaptive step only
 
 Every run is the fluid dam break (column 0.15 x 0.30 m, tank 0.60 m) to T = t sqrt(2g/L) = 3, each
 in its own process (float64 needs its own JAX configuration; memory is returned between runs). The
@@ -28,12 +29,18 @@ import common  # noqa: E402
 
 T_END = 0.27  # T = 3.0 at L = 0.15 m
 BASE = dict(l0=0.005, courant=0.2, cg_tol=1e-5, pressure_source="mixed", float64=False, max_dt_halvings=0)
+LADDER = (0.01, 0.0075, 0.005, 0.0035, 0.0025)
+# the adaptive step (rollout.simulate's adaptive_courant) under the Courant-0.3 cap, halvings as the backstop
+ADAPTIVE = dict(courant=0.3, max_dt_halvings=4, adaptive_courant=0.3)
 
 
-def grid(quick: bool) -> list[dict]:
+def grid(quick: bool, ladders: bool = False) -> list[dict]:
+    if ladders:
+        return [dict(BASE, l0=l0) for l0 in LADDER] + [dict(BASE, l0=l0, **ADAPTIVE) for l0 in LADDER]
     if quick:
         ladder = [0.01, 0.0075]
         configs = [dict(BASE, l0=l0) for l0 in ladder]
+        configs += [dict(BASE, l0=l0, **ADAPTIVE) for l0 in ladder]
         # the fixed steps at Courant 0.3 and 0.4 only show the run-time guard stopping them at the far
         # wall, which stability.py's Courant sweep already grades; quick runs them with halvings only
         configs += [dict(BASE, l0=0.01, courant=0.1)]
@@ -41,7 +48,8 @@ def grid(quick: bool) -> list[dict]:
         configs += [dict(BASE, l0=0.01, cg_tol=t) for t in (1e-3, 1e-7)]
         configs += [dict(BASE, l0=0.01, pressure_source="original"), dict(BASE, l0=0.01, float64=True)]
         return configs
-    configs = [dict(BASE, l0=l0) for l0 in (0.01, 0.0075, 0.005, 0.0035, 0.0025)]
+    configs = [dict(BASE, l0=l0) for l0 in LADDER]
+    configs += [dict(BASE, l0=l0, **ADAPTIVE) for l0 in LADDER]
     configs += [dict(BASE, courant=c) for c in (0.1, 0.3, 0.4)]
     # the same time steps, halved for the chunks that would break the Courant limit (at the far wall)
     configs += [dict(BASE, courant=c, max_dt_halvings=4) for c in (0.3, 0.4)]
@@ -57,7 +65,7 @@ def worker(config: dict) -> dict:
 
     l0 = config["l0"]
     r = dam_break.run(l0, T_END, config["float64"], max_dt_halvings=config.get("max_dt_halvings", 0),
-                      courant=config["courant"], cg_tol=config["cg_tol"], pressure_source=config["pressure_source"])
+                      courant=config["courant"], adaptive_courant=config.get("adaptive_courant"), cg_tol=config["cg_tol"], pressure_source=config["pressure_source"])
     front = r["front"]
     return dict(config, dt=r["dt"], particles=r["particles"], steps=r["steps"], dt_halvings=r["dt_halvings"],
                 error=r["error"].splitlines()[0] if r["error"] else None,
@@ -72,9 +80,10 @@ def pareto(points: list[tuple[float, float]]) -> list[bool]:
     return [not any((w2 <= w and e2 <= e) and (w2 < w or e2 < e) for w2, e2 in points) for w, e in points]
 
 
-def self_convergence(runs: list[dict]) -> dict:
-    """Front distance of each resolution to the finest one over T in [0.4, 2.9], and its log-log slope."""
-    ladder = sorted((r for r in runs if _is_ladder(r)), key=lambda r: -r["l0"])
+def self_convergence(runs: list[dict], on_ladder=None) -> dict:
+    """Front distance of each resolution to the finest one over T in [0.4, 2.9], and its log-log slope
+    (the runs ``on_ladder`` selects; default the fixed-step ladder at the base settings)."""
+    ladder = sorted((r for r in runs if (on_ladder or _is_ladder)(r)), key=lambda r: -r["l0"])
     if len(ladder) < 3:
         return {}
     finest = ladder[-1]
@@ -90,8 +99,14 @@ def self_convergence(runs: list[dict]) -> dict:
     return dict(finest_l0=finest["l0"], rows=rows, slope_self=slope_self, slope_vs_ko_mps=slope_ko)
 
 
+def _is_adaptive_ladder(r):
+    return (all(r.get(k) == v for k, v in ADAPTIVE.items())
+            and all(r.get(k) == BASE[k] for k in ("cg_tol", "pressure_source", "float64")))
+
+
 def _is_ladder(r):
-    return all(r.get(k, 0) == BASE[k] for k in ("courant", "cg_tol", "pressure_source", "float64", "max_dt_halvings"))
+    return (all(r.get(k, 0) == BASE[k] for k in ("courant", "cg_tol", "pressure_source", "float64", "max_dt_halvings"))
+            and not r.get("adaptive_courant"))
 
 
 def label(r: dict) -> str:
@@ -99,19 +114,23 @@ def label(r: dict) -> str:
              r["pressure_source"], "f64" if r["float64"] else "f32"]
     if r.get("max_dt_halvings"):
         parts.append(f"halvings<={r['max_dt_halvings']}")
+    if r.get("adaptive_courant"):
+        parts.append(f"adaptive {r['adaptive_courant']}")
     return " ".join(parts)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--ladders", action="store_true", help="only the resolution ladder at the fixed and the adaptive "
+                    "step (results/accuracy_cost_ladders.*)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         print("RESULT " + json.dumps(worker(json.loads(args.worker))), flush=True)
         return
     runs = []
-    for config in grid(args.quick):
+    for config in grid(args.quick, args.ladders):
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(config)], capture_output=True, text=True)
         line = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")]
@@ -129,6 +148,7 @@ def main():
     for r, flag in zip(ok, front_flags):
         r["pareto"] = flag
     convergence = self_convergence(ok)
+    convergence_adaptive = self_convergence(ok, _is_adaptive_ladder)
     # The front is the leading particle: runs that differ only in solver round-off (CG tolerance
     # <= 1e-5, either precision, at the base resolution, Courant number and source) scatter by this
     # much near the far wall. Differences below it are not resolved by this metric.
@@ -152,18 +172,25 @@ def main():
                      f"l0 = {convergence['finest_l0'] * 1e3:g} mm run falls with slope {convergence['slope_self']:.2f} "
                      f"in log l0; its distance to K&O's MPS curve with slope {convergence['slope_vs_ko_mps']:.2f} "
                      "(K&O's curve is itself an l0 = 5 mm-class MPS result, not the converged solution).")
+    if convergence_adaptive:
+        notes.append(f"With the adaptive step (adaptive_courant 0.3 under the Courant-0.3 cap): slope "
+                     f"{convergence_adaptive['slope_self']:.2f} to its own l0 = "
+                     f"{convergence_adaptive['finest_l0'] * 1e3:g} mm run, {convergence_adaptive['slope_vs_ko_mps']:.2f} "
+                     "to K&O's MPS curve.")
     if np.isfinite(noise):
         notes.append(f"Noise floor of the metric: the {len(same)} runs at the base settings with CG tolerance <= 1e-5 "
                      f"(float32 and float64) scatter over {min(same):.4f}-{max(same):.4f} L ({noise:.4f} L); the "
                      "front is one leading particle, and the runs part near the far wall (T > 2.5).")
     if recommended:
         notes.append(f"Cheapest run within that floor of the best error ({best:.4f} L): {recommended}.")
-    data = dict(t_end=T_END, quick=args.quick, runs=runs, convergence=convergence, recommended=recommended,
+    data = dict(t_end=T_END, quick=args.quick, ladders=args.ladders, runs=runs, convergence=convergence,
+                convergence_adaptive=convergence_adaptive, recommended=recommended,
                 noise_floor=noise, best_error=best)
     header = ["run", "particles", "dt (s)", "steps", "CG it/step", "wall (s)", "mean abs dZ vs K&O MPS",
               "RMS rel vs M&M", "Pareto", "error"]
-    common.write("accuracy_cost", data, header, rows, "\n\n".join(notes))
-    plot(ok, common.RESULTS / "accuracy_cost.png")
+    name = "accuracy_cost_ladders" if args.ladders else "accuracy_cost"
+    common.write(name, data, header, rows, "\n\n".join(notes))
+    plot(ok, common.RESULTS / f"{name}.png")
 
 
 def plot(runs, path):
@@ -173,15 +200,18 @@ def plot(runs, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    groups = {"resolution": _is_ladder, "float64": lambda r: r["float64"],
-              "original source": lambda r: r["pressure_source"] == "original"}
+    groups = {"resolution": _is_ladder, "resolution, adaptive step": _is_adaptive_ladder,
+              "float64": lambda r: r["float64"], "original source": lambda r: r["pressure_source"] == "original"}
     done = set()
     for name, test in groups.items():
         sel = [r for r in runs if test(r) and id(r) not in done]
         done |= {id(r) for r in sel}
+        if not sel:
+            continue
         ax.scatter([r["wall_s"] for r in sel], [r["front_error_ko_mps"] for r in sel], label=name, s=30)
     rest = [r for r in runs if id(r) not in done]
-    ax.scatter([r["wall_s"] for r in rest], [r["front_error_ko_mps"] for r in rest], label="Courant / CG tol (f32)", s=30)
+    if rest:
+        ax.scatter([r["wall_s"] for r in rest], [r["front_error_ko_mps"] for r in rest], label="Courant / CG tol (f32)", s=30)
     front = sorted((r for r in runs if r.get("pareto")), key=lambda r: r["wall_s"])
     ax.plot([r["wall_s"] for r in front], [r["front_error_ko_mps"] for r in front], "k--", lw=1, label="Pareto front")
     for r in runs:
