@@ -375,6 +375,10 @@ def _first_call(run, carry) -> bool:
     return True
 
 
+ADAPTIVE_RANGE_HALVINGS = 4
+"""An adaptive step (``simulate(adaptive_courant=...)``) goes down to at least ``dt / 2**4``."""
+
+
 def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_chunk: int = 10, writer=None,
              progress: bool = True, keep_frames: bool = True, stop_when: Callable | None = None,
              start_carry: Carry | None = None, start_frame: int = 0, on_chunk: Callable | None = None,
@@ -409,8 +413,9 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             step count in ``diagnostics["steps"]``.
         adaptive_courant: with a value, every step's length is chosen from the state before it
             so that ``max|u| dt / l0`` is this number (see :func:`_advance_frame`), never above
-            the scene's ``dt`` nor below ``dt / 2**max_dt_halvings``; below ``spec.courant_max``,
-            whose breach still re-runs the chunk at half the cap. Compiles its own chunk (the
+            the scene's ``dt`` nor below ``dt / 2**max(max_dt_halvings, 4)``; below
+            ``spec.courant_max``, whose breach stops the run (or, with ``max_dt_halvings``,
+            re-runs the chunk at half the cap). Compiles its own chunk (the
             fixed step's stays as it was). None (default): the scene's ``dt`` (or its halvings).
 
     Raises:
@@ -440,6 +445,8 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
     run = _cached_runner(spec, capacity_multiplier, steps_per_frame, fpc, adaptive_courant is not None)
 
     most_steps = steps_per_frame << max_dt_halvings  # the smallest step allowed is dt / 2**max_dt_halvings
+    # the adaptive step's own floor: dt / 2**ADAPTIVE_RANGE_HALVINGS even without re-runs, lower with them
+    adaptive_steps = steps_per_frame << max(max_dt_halvings, ADAPTIVE_RANGE_HALVINGS)
 
     def frame_steps(n, sub):
         return np.array([sub] * n + [0] * (fpc - n), np.int32)
@@ -468,7 +475,7 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
             start = carry
             compiles = _first_call(run, start)
             t0 = time.perf_counter()
-            new_carry, frames, diag = run(start, sub_params(sub), frame_steps(n, sub), most_steps,
+            new_carry, frames, diag = run(start, sub_params(sub), frame_steps(n, sub), adaptive_steps,
                                          adaptive_courant or 0.0)
             flags = int(new_carry.flags)
             elapsed = time.perf_counter() - t0

@@ -92,6 +92,9 @@ def test_adaptive_time_step_holds_the_courant_number_and_keeps_the_frames():
     assert dts[0] == pytest.approx(cap, rel=1e-5) and np.min(dts) < 0.6 * cap
     assert result.n_steps == int(np.sum(result.diagnostics["steps"]))
     np.testing.assert_allclose(result.diagnostics["steps"] * dts, frame_dt, rtol=1e-4)
+    # without re-runs the adaptive step still has its range (down to dt / 16)
+    plain = simulate(fast, t_end=0.3, frame_dt=frame_dt, frames_per_chunk=5, progress=False, adaptive_courant=0.3)
+    assert np.min(plain.diagnostics["dt"]) < 0.6 * cap and plain.dt_halvings == 0
     with pytest.raises(ValueError, match="adaptive_courant=0.6"):
         simulate(scene, t_end=0.1, progress=False, adaptive_courant=0.6)
 
