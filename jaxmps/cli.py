@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="re-run a chunk that breaks the Courant limit (or goes non-finite) at half the time step, "
                      "down to dt/2^N, and lengthen it again once the flow allows (default 0: a fixed time step)")
     run.add_argument("--adaptive-courant", type=float, default=None, metavar="C",
-                     help="choose each frame's time step so that max|u| dt / l0 = C (e.g. 0.3), never above the "
+                     help="choose every time step from the speed so that max|u| dt / l0 = C (e.g. 0.3), never above the "
                      "scene's dt (give a larger --dt as the cap) nor below dt/16 (dt/2^N with a larger --max-dt-halvings, "
                      "which also re-runs a chunk that breaks the limit; default: the fixed dt)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
