@@ -71,4 +71,4 @@ def write(name: str, data: dict, table_header: list[str], table_rows: list[list]
 def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"
-    return str(v)
+    return str(v).replace("|", "\\|")  # a cell's own pipes (an error's "max|u|") must not split the row
