@@ -84,16 +84,18 @@ class FrameDiagnostics:
     n_escaped: jax.Array
 
 
-def _advance(step_fn, carry: Carry, params, n_steps):
-    def body(c: Carry, _):
-        state, nbrs, d = step_fn(c.state, c.nbrs, params)
-        first = jnp.where((c.first_error_step < 0) & (d.flags != 0), c.step, c.first_error_step)
-        # Once a bit is raised, freeze the state: later frames repeat the last good one.
-        bad = c.flags != 0
-        state = jax.tree.map(lambda new, old: jnp.where(bad, old, new), state, c.state)
-        return Carry(state, nbrs, c.flags | d.flags, c.step + 1, first), d
+def _carry_step(step_fn, c: Carry, params):
+    """One step of the carry → ``(carry, StepDiagnostics)``, the error bits accumulated."""
+    state, nbrs, d = step_fn(c.state, c.nbrs, params)
+    first = jnp.where((c.first_error_step < 0) & (d.flags != 0), c.step, c.first_error_step)
+    # Once a bit is raised, freeze the state: later frames repeat the last good one.
+    bad = c.flags != 0
+    state = jax.tree.map(lambda new, old: jnp.where(bad, old, new), state, c.state)
+    return Carry(state, nbrs, c.flags | d.flags, c.step + 1, first), d
 
-    return jax.lax.scan(body, carry, None, length=n_steps)
+
+def _advance(step_fn, carry: Carry, params, n_steps):
+    return jax.lax.scan(lambda c, _: _carry_step(step_fn, c, params), carry, None, length=n_steps)
 
 
 def _advance_frame(step_fn, carry: Carry, params, n_steps, courant_target, l0: float, max_steps, adaptive: bool):
@@ -135,14 +137,11 @@ def _advance_frame(step_fn, carry: Carry, params, n_steps, courant_target, l0: f
         i, remaining, c, a = loop
         if adaptive:
             dt = step_length(c, remaining)
-            state, nbrs, d = step_fn(c.state, c.nbrs, params.replace(dt=dt))
+            c, d = _carry_step(step_fn, c, params.replace(dt=dt))
+            # the last piece is exactly what remained, so the span closes at zero
+            remaining = jnp.where(dt >= remaining, 0.0, remaining - dt).astype(real)
         else:  # params as given: the fixed step's program is the one the step was always compiled to
-            dt = dt_max
-            state, nbrs, d = step_fn(c.state, c.nbrs, params)
-        first = jnp.where((c.first_error_step < 0) & (d.flags != 0), c.step, c.first_error_step)
-        bad = c.flags != 0  # once a bit is raised, freeze the state: later frames repeat the last good one
-        state = jax.tree.map(lambda new, old: jnp.where(bad, old, new), state, c.state)
-        c = Carry(state, nbrs, c.flags | d.flags, c.step + 1, first)
+            c, d = _carry_step(step_fn, c, params)
         a = dict(cg_sum=a["cg_sum"] + d.cg_iterations.astype(real),
                  cg_max=jnp.maximum(a["cg_max"], d.cg_iterations.astype(jnp.int32)),
                  residual=jnp.maximum(a["residual"], d.cg_residual.astype(real)),
@@ -151,8 +150,6 @@ def _advance_frame(step_fn, carry: Carry, params, n_steps, courant_target, l0: f
                  pressure=jnp.maximum(a["pressure"], d.max_pressure.astype(real)),
                  n_surface=d.n_surface.astype(jnp.int32), flags=a["flags"] | d.flags.astype(jnp.int32),
                  n_escaped=d.n_escaped.astype(jnp.int32))
-        # the last piece is exactly what remained, so the span closes at zero
-        remaining = jnp.where(dt >= remaining, 0.0, remaining - dt).astype(real)
         return i + 1, remaining, c, a
 
     steps, _, carry, a = jax.lax.while_loop(cond, body, (zero_i, span, carry, acc))
