@@ -24,6 +24,14 @@ there at dt = 1 ms, and 7.2 ms at 5 mm, where γ = 0.01 meant 4-5 ms. Still wate
 narrow good band of τ that moves to shorter times at finer spacings (docs/model.md, *What sets the
 spurious speed*: at 5 mm, 7 and 10 ms gave RMS 0.35 and 0.30 % of sqrt(gH), 5 and 14 ms 0.49 and 1.1 %)."""
 STANDARD_GRAVITY = 9.81
+FLUID_CG_TOL = 3e-4
+"""``cg_tol`` in scenes without solids. On the paper's dam break at l0 = 5 mm it needs 12-13 CG iterations a
+step against 19 at 1e-5, and the front stays within the run-to-run scatter of 1e-5's at the fixed and the
+adaptive step (1e-3 needs 10-11, but moves the adaptive step's front 0.015 L further from Koshizuka & Oka's
+curve); still water keeps its bottom pressure and spurious speed (``benchmarks/cg_tolerance.py``,
+``benchmarks/results/cg_tolerance.md``)."""
+SOLID_CG_TOL = 1e-5
+"""``cg_tol`` in scenes with solids, where every granular table was measured with it."""
 FRICTION_MODELS = ("none", "stacking", "pressure")
 FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise", "viscoplastic")
 FREE_SURFACES = ("virtual", "dirichlet")
@@ -122,7 +130,9 @@ class SolverSpec:
             dam break to 0.26 s (one run).
         compressibility: artificial compressibility α (1/Pa) on the diagonal of the
             pressure equation; keeps the operator positive definite.
-        cg_tol: relative residual at which conjugate gradients stops.
+        cg_tol: relative residual at which conjugate gradients stops; ``None`` (default):
+            ``FLUID_CG_TOL`` (3e-4) in scenes without solids, ``SOLID_CG_TOL`` (1e-5) with them
+            (see :attr:`cg_tol_model`).
         cg_max_iter: iteration cap of conjugate gradients.
         cg_tangent_tol: relative residual of the derivative solves of the pressure equation (the
             tangent solve of forward mode, the adjoint solve of reverse mode); ``None`` uses
@@ -167,7 +177,7 @@ class SolverSpec:
         friction_sweeps: projected Jacobi sweeps of the ``"implicit"`` and ``"pairwise"`` friction solves.
         plastic_nu_max: cap of the ``"viscoplastic"`` plastic viscosity (m²/s), where the material
             barely deforms; larger values stiffen the linear solve.
-        plastic_max_iter: CG iteration cap of the ``"viscoplastic"`` solve (its tolerance is ``cg_tol``).
+        plastic_max_iter: CG iteration cap of the ``"viscoplastic"`` solve (its tolerance is :attr:`cg_tol_model`).
         stacking_includes_self: the stacking weight ``W_i`` counts particle ``i``'s own weight
             besides the weight above it (the load on the contacts beneath ``i``). With the paper's
             strictly-above reading (False) a surface particle has no friction at all, the free
@@ -213,7 +223,7 @@ class SolverSpec:
     surface_density_scale: float = 1.0
     source_relaxation: float = 0.2
     compressibility: float = 0.45e-9
-    cg_tol: float = 1e-5
+    cg_tol: float | None = None
     cg_max_iter: int = 400
     cg_tangent_tol: float | None = None
     cg_preconditioner: str = "auto"
@@ -293,8 +303,8 @@ class SolverSpec:
             fail("source_relaxation", self.source_relaxation, "must lie in (0, 1]; 0.2 is customary")
         if not self.compressibility >= 0.0:
             fail("compressibility", self.compressibility, "must be >= 0 (1/Pa)")
-        if not 0.0 < self.cg_tol < 1.0:
-            fail("cg_tol", self.cg_tol, "the relative CG tolerance must lie in (0, 1)")
+        if self.cg_tol is not None and not 0.0 < self.cg_tol < 1.0:
+            fail("cg_tol", self.cg_tol, "the relative CG tolerance must lie in (0, 1), or None for the scene's default")
         if self.cg_tangent_tol is not None and not 0.0 < self.cg_tangent_tol < 1.0:
             fail("cg_tangent_tol", self.cg_tangent_tol, "the relative tolerance must lie in (0, 1), or None for cg_tol")
         if self.cg_preconditioner not in CG_PRECONDITIONERS:
@@ -321,6 +331,13 @@ class SolverSpec:
         if self.virtual_pressure != "auto":
             return self.virtual_pressure
         return "ghost" if self.free_surface == "virtual" and not self.has_solid else "zero"
+
+    @property
+    def cg_tol_model(self) -> float:
+        """``cg_tol`` with ``None`` resolved: ``FLUID_CG_TOL`` without solids, ``SOLID_CG_TOL`` with them."""
+        if self.cg_tol is not None:
+            return self.cg_tol
+        return SOLID_CG_TOL if self.has_solid else FLUID_CG_TOL
 
     @property
     def source_time_model(self) -> float | None:

@@ -284,7 +284,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
             b = jnp.where(unknown, pressure_lib.source_term(spec, rho, dt, n_source, div_u), 0.0)
             system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing, r_star)
             x0 = jnp.where(unknown, state.pressure[:rows], 0.0)
-            p, iterations, residual = pressure_lib.solve(spec, spec.cg_tol, spec.cg_max_iter, system, b, x0)
+            p, iterations, residual = pressure_lib.solve(spec, spec.cg_tol_model, spec.cg_max_iter, system, b, x0)
             if spec.clamp_negative_pressure:
                 p = jnp.maximum(p, 0.0)
             p = jnp.where(unknown, p, 0.0)
@@ -337,7 +337,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 moving_j = gather(kind_all <= SOLID, geometry)
                 du = viscoplastic_friction(_pad_rows(velocity, n), solid, moving_j, geometry, w_lap, w_gradient,
                                            stress, params.mu, rho, dt, n0_lap, lam, spec.n0_gradient,
-                                           spec.plastic_nu_max, spec.cg_tol, spec.plastic_max_iter)
+                                           spec.plastic_nu_max, spec.cg_tol_model, spec.plastic_max_iter)
                 velocity = velocity + du
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "pairwise":

@@ -119,6 +119,16 @@ def test_still_water_is_no_noisier_at_half_the_time_step(still_water):
     assert rms_half < 1.2 * rms_full, (rms_half / still_water["sqrt_gH"], rms_full / still_water["sqrt_gH"])
 
 
+def test_cg_tol_default_is_loose_for_fluids_and_tight_with_solids():
+    from jaxmps.spec import FLUID_CG_TOL, SOLID_CG_TOL
+
+    fluid = jaxmps.build_scene("hydrostatic", l0=0.02, width=0.1, height=0.1).spec
+    solid = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3, material="solid").spec
+    assert fluid.cg_tol is None and solid.cg_tol is None
+    assert (fluid.cg_tol_model, solid.cg_tol_model) == (FLUID_CG_TOL, SOLID_CG_TOL) == (3e-4, 1e-5)
+    assert fluid.replace(cg_tol=1e-6).cg_tol_model == solid.replace(cg_tol=1e-6).cg_tol_model == 1e-6
+
+
 def test_virtual_pressure_auto_is_ghost_for_fluids_and_zero_with_solids():
     fluid = jaxmps.build_scene("hydrostatic", l0=0.02, width=0.1, height=0.1).spec
     solid = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3, material="solid").spec

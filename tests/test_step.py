@@ -24,7 +24,7 @@ def test_step_jits_and_keeps_dtype(dtype):
         state, nbrs, diag = step(scene.state, nbrs, scene.params)
         assert state.position.dtype == dtype and state.pressure.dtype == dtype
         assert int(diag.flags) == 0 and int(diag.cg_iterations) > 0
-        assert float(diag.cg_residual) <= scene.spec.cg_tol * 1.01 or dtype == jnp.float32
+        assert float(diag.cg_residual) <= scene.spec.cg_tol_model * 1.01 or dtype == jnp.float32
         assert np.all(np.isfinite(np.asarray(state.position)))
         # fixed particles do not move
         fixed = np.asarray(scene.state.kind) >= jaxmps.WALL
