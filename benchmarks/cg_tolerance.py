@@ -15,14 +15,16 @@ For each tolerance:
   sqrt(gH), CG iterations a step.
 
 One trajectory of either flow is chaotic, so each setting runs three times with dt x (1, 1 + 1e-5,
-1 - 1e-5) and the table gives the mean and the range over the three. Runs are serial, in one process
-(each compiles its own program; compile time is not counted).
+1 - 1e-5) and the table gives the mean and the range over the three. Runs are serial; each dam-break
+run in a fresh process (compile time is not counted), in rounds that run every setting once, the
+still-water runs in this process.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -38,24 +40,32 @@ L0_DAM, T_DAM = 0.005, 0.27
 L0_STILL, H_STILL, T_STILL, SETTLE = 0.01, 0.2, 6.0, 1.0
 
 
-def dam_break_runs(tol: float, adaptive: bool) -> list[dict]:
+_WORKER = """
+import json, sys
+sys.path.insert(0, {here!r})
+import dam_break
+r = dam_break.run({l0}, {t_end}, cg_tol={tol}, **{options})
+print("RESULT " + json.dumps(dict(front_ko_mps=r["front"]["vs_koshizuka_oka_mps"]["mean_abs"],
+                                  rms_martin_moyce=r["front"]["vs_martin_moyce"]["rms_relative"],
+                                  cg_iterations=r["cg_iterations_mean"], ms_per_step=r["ms_per_step"],
+                                  steps=r["steps"], error=r["error"])))
+"""
+
+
+def dam_break_run(tol: float, adaptive: bool, scale: float) -> dict:
+    """One run in a fresh process (its own compiled program and memory)."""
+    import subprocess
+
     import jaxmps
 
     dt0 = 0.2 * L0_DAM / jaxmps.build_scene("dam-break", l0=L0_DAM).info["speed_scale"]
-    runs = []
-    for scale in SCALES:
-        if adaptive:
-            r = dam_break.run(L0_DAM, T_DAM, courant=0.3 * scale, max_dt_halvings=4, adaptive_courant=0.3, cg_tol=tol)
-        else:
-            r = dam_break.run(L0_DAM, T_DAM, dt=dt0 * scale, cg_tol=tol)
-        runs.append(dict(scale=scale, front_ko_mps=r["front"]["vs_koshizuka_oka_mps"]["mean_abs"],
-                         rms_martin_moyce=r["front"]["vs_martin_moyce"]["rms_relative"],
-                         cg_iterations=r["cg_iterations_mean"], ms_per_step=r["ms_per_step"], steps=r["steps"],
-                         error=r["error"]))
-        print(f"[cg_tolerance] dam break tol {tol:g} {'adaptive' if adaptive else 'fixed'} x{scale}: "
-              f"front {runs[-1]['front_ko_mps']:.4f} L, {runs[-1]['cg_iterations']:.1f} CG it, "
-              f"{runs[-1]['ms_per_step']:.2f} ms/step", flush=True)
-    return runs
+    options = dict(courant=0.3 * scale, max_dt_halvings=4, adaptive_courant=0.3) if adaptive else dict(dt=dt0 * scale)
+    code = _WORKER.format(here=str(HERE), l0=L0_DAM, t_end=T_DAM, tol=tol, options=options)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    r = json.loads(next(line for line in out.splitlines() if line.startswith("RESULT {"))[7:])
+    print(f"[cg_tolerance] dam break tol {tol:g} {'adaptive' if adaptive else 'fixed'} x{scale}: "
+          f"front {r['front_ko_mps']:.4f} L, {r['cg_iterations']:.1f} CG it, {r['ms_per_step']:.2f} ms/step", flush=True)
+    return dict(scale=scale, **r)
 
 
 def still_water_runs(tol: float) -> list[dict]:
@@ -94,16 +104,19 @@ def main():
     args = ap.parse_args()
     tols = [float(t) for t in args.tols.split(",")]
     data, rows = dict(tols=tols, dam_break={}, still_water={}), []
-    for tol in tols:
-        for adaptive in (False, True):
-            runs = dam_break_runs(tol, adaptive)
-            data["dam_break"][f"{tol:g}-{'adaptive' if adaptive else 'fixed'}"] = runs
-            rows.append([f"dam break 5 mm, {'adaptive C0.3' if adaptive else 'fixed C0.2'}", f"{tol:g}",
-                         _mean_range([r["front_ko_mps"] for r in runs]),
-                         _mean_range([r["rms_martin_moyce"] for r in runs], "{:.3f}"),
-                         _mean_range([r["cg_iterations"] for r in runs], "{:.1f}"),
-                         _mean_range([r["ms_per_step"] for r in runs], "{:.2f}"), "", "",
-                         "; ".join(sorted({r["error"] for r in runs if r["error"]}))])
+    settings = [(tol, adaptive) for tol in tols for adaptive in (False, True)]
+    runs = {setting: [] for setting in settings}
+    for scale in SCALES:  # interleaved: every setting once per round, so the machine's drift hits them alike
+        for tol, adaptive in settings:
+            runs[tol, adaptive].append(dam_break_run(tol, adaptive, scale))
+    for (tol, adaptive), rs in runs.items():
+        data["dam_break"][f"{tol:g}-{'adaptive' if adaptive else 'fixed'}"] = rs
+        rows.append([f"dam break 5 mm, {'adaptive C0.3' if adaptive else 'fixed C0.2'}", f"{tol:g}",
+                     _mean_range([r["front_ko_mps"] for r in rs]),
+                     _mean_range([r["rms_martin_moyce"] for r in rs], "{:.3f}"),
+                     _mean_range([r["cg_iterations"] for r in rs], "{:.1f}"),
+                     _mean_range([r["ms_per_step"] for r in rs], "{:.2f}"), "", "",
+                     "; ".join(sorted({r["error"] for r in rs if r["error"]}))])
     if not args.skip_still_water:
         for tol in tols:
             runs = still_water_runs(tol)
@@ -117,7 +130,7 @@ def main():
     notes = ("Mean (range) over three runs with dt x (1, 1 + 1e-5, 1 - 1e-5). Dam break: the paper's geometry at "
              f"l0 = {L0_DAM} m to t = {T_DAM} s; front = mean |dZ| (Z = x/L) against Koshizuka & Oka's MPS curve over "
              "T in [0.4, 2.9], and the RMS relative error against Martin & Moyce over T in [0.4, 3.0]; ms a step after "
-             "the compiling chunk (runs serial, one process, 2 cores: single timings scatter by up to 30 % here). "
+             "the compiling chunk (runs serial, each in its own process, 2 cores: single timings scatter by up to 30 % here). "
              f"Still water: 0.2 x {H_STILL} m at l0 = {L0_STILL} m, statistics over t in [{SETTLE}, {T_STILL}] s; bottom "
              "pressure over rho g (H - y), mean / std over time; spurious speed over sqrt(gH). "
              "`python benchmarks/cg_tolerance.py`.")
