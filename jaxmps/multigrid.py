@@ -205,10 +205,17 @@ def build(hierarchy: GridHierarchy, idx: jax.Array, off: jax.Array, diagonal: ja
     center = stencil_size // 2
     # Each row's couplings summed per stencil offset (masked sums over the slots), then the rows
     # summed per cell: a scatter of [rows, S] instead of one of every slot (5x faster in the step).
+    # Only the offsets up to the centre are summed: A is symmetric, so A_c[o, c] = A_c[-o, c + o], and
+    # the offsets past the centre are the mirrored ones shifted (offset s and stencil_size - 1 - s are
+    # negatives of each other). Half the masked sums, and a coarse operator symmetric to the last bit.
     flat_offset = _flat_offset(offset, reach)
-    per_row = jnp.stack([slot_sum(jnp.where(flat_offset == s, -off, 0.0)) for s in range(stencil_size)], axis=1)
+    per_row = jnp.stack([slot_sum(jnp.where(flat_offset == s, -off, 0.0)) for s in range(center + 1)], axis=1)
     per_row = per_row.at[:, center].add(jnp.where(unknown, diagonal, 0.0))
-    stencil = jax.ops.segment_sum(per_row, cell, num_segments=cells).T.reshape((stencil_size,) + shape)
+    half = jax.ops.segment_sum(per_row, cell, num_segments=cells).T.reshape((center + 1,) + shape)
+    padded = jnp.pad(half, ((0, 0),) + ((reach, reach),) * dim)
+    mirrored = [padded[(stencil_size - 1 - s,) + tuple(slice(reach + o, reach + o + n) for o, n in zip(offset_s, shape))]
+                for s, offset_s in enumerate(_offsets(dim, reach)) if s > center]
+    stencil = jnp.concatenate([half, jnp.stack(mirrored)]) if mirrored else half
     stencils, inv_center = [], []
     for level in range(1, len(hierarchy.shapes)):
         stencils.append(stencil)
