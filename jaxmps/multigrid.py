@@ -213,8 +213,11 @@ def build(hierarchy: GridHierarchy, idx: jax.Array, off: jax.Array, diagonal: ja
     per_row = per_row.at[:, center].add(jnp.where(unknown, diagonal, 0.0))
     half = jax.ops.segment_sum(per_row, cell, num_segments=cells).T.reshape((center + 1,) + shape)
     padded = jnp.pad(half, ((0, 0),) + ((reach, reach),) * dim)
-    mirrored = [padded[(stencil_size - 1 - s,) + tuple(slice(reach + o, reach + o + n) for o, n in zip(offset_s, shape))]
-                for s, offset_s in enumerate(_offsets(dim, reach)) if s > center]
+    mirrored = []
+    for s, shift in enumerate(_offsets(dim, reach)):
+        if s > center:  # A_c[shift][c] = A_c[-shift][c + shift], zero beyond the grid
+            window = tuple(slice(reach + o, reach + o + n) for o, n in zip(shift, shape))
+            mirrored.append(padded[(stencil_size - 1 - s,) + window])
     stencil = jnp.concatenate([half, jnp.stack(mirrored)]) if mirrored else half
     stencils, inv_center = [], []
     for level in range(1, len(hierarchy.shapes)):

@@ -73,7 +73,8 @@ def test_still_water_stays_near_hydrostatic(still_water):
 
 
 def test_still_water_bottom_pressure_is_steady(still_water):
-    """Measured: std 0.15, 0.15 and 0.14 % (0.17, 0.13 and 0.10 % with the per-step γ = 0.01 before
+    """Measured: std 0.11, 0.17 and 0.12 % at the fluid CG tolerance 3e-4 (0.15, 0.15 and 0.14 % at 1e-5,
+    benchmarks/results/cg_tolerance.md; 0.17, 0.13 and 0.10 % with the per-step γ = 0.01 before
     ``source_time``; 0.20-0.28 % with ghost pressures but no shifting; 4.0-7.3 % with
     zero virtual pressure and no shifting, the defaults before)."""
     stds = [run["ratio"].std() for run in still_water["runs"]]
@@ -88,16 +89,18 @@ def test_still_water_keeps_every_particle_in_the_tank(still_water):
 
 
 def test_still_water_mean_bottom_pressure_within_3_percent(still_water):
-    """Measured: 0.976, 0.977 and 0.976 (0.975-0.977 with the per-step γ; 0.90-1.03 with
+    """Measured: 0.976, 0.975 and 0.976 at CG 3e-4 (0.976, 0.977 and 0.976 at 1e-5; 0.975-0.977 with the
+    per-step γ; 0.90-1.03 with
     ``virtual_pressure="zero"`` and no shifting)."""
     means = [run["ratio"].mean() for run in still_water["runs"]]
     assert max(abs(m - 1.0) for m in means) < 0.03, f"mean bottom pressure {np.round(means, 4)} rho g (H - y)"
 
 
-@pytest.mark.xfail(strict=True, reason="measured max spurious speed 5.1, 6.0 and 5.4 % of sqrt(gH) in the three runs "
-                                       "at l0 = 1 cm with shifting (5.3-5.7 % with the per-step source_gamma before "
-                                       "source_time, whose tau is the same here; 10.0-13.2 % with ghost pressures alone, "
-                                       "5.7-9.8 % with the earlier zero-pressure defaults; target 1 %), RMS 0.6-0.7 %: "
+@pytest.mark.xfail(strict=True, reason="measured max spurious speed 4.3, 5.1 and 4.2 % of sqrt(gH) in the three runs "
+                                       "at l0 = 1 cm with shifting and CG at 3e-4 (5.1, 6.0 and 5.4 % at 1e-5; 5.3-5.7 % "
+                                       "with the per-step source_gamma before source_time, whose tau is the same here; "
+                                       "10.0-13.2 % with ghost pressures alone, "
+                                       "5.7-9.8 % with the earlier zero-pressure defaults; target 1 %), RMS 0.55-0.65 %: "
                                        "the fastest particle sits in the surface row in every run, and interior rows "
                                        "reach 2-3 %; see docs/model.md")
 def test_still_water_spurious_speed_below_1_percent(still_water):
