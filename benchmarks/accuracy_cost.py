@@ -7,7 +7,7 @@
 Every run is the fluid dam break (column 0.15 x 0.30 m, tank 0.60 m) to T = t sqrt(2g/L) = 3, each
 in its own process (float64 needs its own JAX configuration; memory is returned between runs). The
 grid is one factor at a time around the defaults (l0 = 5 mm, Courant 0.2 at sqrt(2gH), CG tolerance
-1e-5, mixed source, float32) plus the resolution ladder l0 in {10, 7.5, 5, 3.5, 2.5} mm, which gives
+3e-4, the fluid default, mixed source, float32) plus the resolution ladder l0 in {10, 7.5, 5, 3.5, 2.5} mm, which gives
 the observed convergence: the log-log slope of the front's distance to the finest run (self-
 convergence) and of its distance to Koshizuka & Oka's MPS curve. Writes results/accuracy_cost.json,
 .md and accuracy_cost.png (error against wall time, the Pareto front marked).
@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 T_END = 0.27  # T = 3.0 at L = 0.15 m
-BASE = dict(l0=0.005, courant=0.2, cg_tol=1e-5, pressure_source="mixed", float64=False, max_dt_halvings=0)
+# the shipped fluid defaults (cg_tol: jaxmps.spec.FLUID_CG_TOL, 1e-5 before 2026-12-20)
+BASE = dict(l0=0.005, courant=0.2, cg_tol=3e-4, pressure_source="mixed", float64=False, max_dt_halvings=0)
 LADDER = (0.01, 0.0075, 0.005, 0.0035, 0.0025)
 # the adaptive step (rollout.simulate's adaptive_courant) under the Courant-0.3 cap, halvings as the backstop
 ADAPTIVE = dict(courant=0.3, max_dt_halvings=4, adaptive_courant=0.3)
@@ -53,7 +54,7 @@ def grid(quick: bool, ladders: bool = False) -> list[dict]:
     configs += [dict(BASE, courant=c) for c in (0.1, 0.3, 0.4)]
     # the same time steps, halved for the chunks that would break the Courant limit (at the far wall)
     configs += [dict(BASE, courant=c, max_dt_halvings=4) for c in (0.3, 0.4)]
-    configs += [dict(BASE, cg_tol=t) for t in (1e-3, 1e-4, 1e-6, 1e-7, 1e-8)]
+    configs += [dict(BASE, cg_tol=t) for t in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)]
     configs += [dict(BASE, cg_tol=t, float64=True) for t in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)]
     configs += [dict(BASE, pressure_source="original"), dict(BASE, pressure_source="original", courant=0.1)]
     return configs
@@ -168,7 +169,7 @@ def main():
              "RMS relative error against Martin & Moyce over T in [0.4, 3.0]. Pareto: no other run is both faster "
              "and closer."]
     if convergence:
-        notes.append(f"Observed convergence (CG 1e-5, Courant 0.2, float32): the front's distance to the "
+        notes.append(f"Observed convergence (CG {BASE['cg_tol']:g}, Courant 0.2, float32): the front's distance to the "
                      f"l0 = {convergence['finest_l0'] * 1e3:g} mm run falls with slope {convergence['slope_self']:.2f} "
                      f"in log l0; its distance to K&O's MPS curve with slope {convergence['slope_vs_ko_mps']:.2f} "
                      "(K&O's curve is itself an l0 = 5 mm-class MPS result, not the converged solution).")
