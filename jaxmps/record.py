@@ -138,6 +138,9 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         max_dt_halvings=max_dt_halvings, adaptive_courant=adaptive_courant,
         particles={name: int((kind == code).sum()) for code, name in KIND_NAMES.items()} | {"total": int(len(kind))},
         spec=dataclasses.asdict(scene.spec), params=scene.params.as_dict(), info=scene.info, machine=machine_info(),
+        # the settings whose spec default is 'auto' or None, as this scene resolves them
+        spec_resolved=dict(cg_tol=scene.spec.cg_tol_model, source_time=scene.spec.source_time_model,
+                           virtual_pressure=scene.spec.virtual_pressure_model),
     )
     write_json_atomic(out / "summary.json", summary)
     t0 = time.perf_counter()

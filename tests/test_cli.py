@@ -20,6 +20,9 @@ def test_run_writes_every_output(tmp_path, capsys):
     assert summary["particles"]["fluid"] == 8 * 10
     assert summary["frames"] == 5 and summary["steps"] > 0
     assert "bottom_pressure_ratio" in summary["observables"]
+    # the auto settings as run: a fluid scene's CG tolerance, density-term relaxation time, ghost pressures
+    assert summary["spec"]["cg_tol"] is None and summary["spec_resolved"]["cg_tol"] == 3e-4
+    assert summary["spec_resolved"]["source_time"] > 0 and summary["spec_resolved"]["virtual_pressure"] == "ghost"
     assert validate_xdmf(out / "trajectory.xdmf") == []
     with h5py.File(out / "trajectory.h5", "r", libver="latest", swmr=True) as f:
         assert f["position"].shape[0] == 5 and f["position"].shape[2] == 2
