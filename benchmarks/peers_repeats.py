@@ -1,6 +1,8 @@
 """The peers comparison repeated: jaxmps and PySPH's fast schemes, interleaved, medians and ranges.
 
     flock /tmp/jaxmps_timing.lock python benchmarks/peers_repeats.py [--repeats 3] [--l0 0.005] [--cores 2]
+    flock /tmp/jaxmps_timing.lock python benchmarks/peers_repeats.py --cores 1 \
+        --codes jaxmps,jaxmps-adaptive,pysph-wcsph,pysph-sisph-dt1e-3 --name peers_repeats_1core
 
 One invocation of ``peers.py`` times each code once, and on this kind of machine single runs of the
 same code differ by up to 30 % between invocations. Here every code of the list runs ``--repeats``
@@ -33,6 +35,7 @@ def main():
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--t-end", type=float, default=0.27)
     ap.add_argument("--codes", default=DEFAULT_CODES, help="comma list; '+openmp' runs a PySPH scheme with --openmp")
+    ap.add_argument("--name", default="peers_repeats", help="results file stem (e.g. peers_repeats_1core)")
     args = ap.parse_args()
     codes = args.codes.split(",")
     peers.write_drivers()
@@ -66,7 +69,7 @@ def main():
              "(jaxmps after its compiling chunk, PySPH its solve()). jaxmps-adaptive: adaptive_courant 0.3 under "
              "the Courant-0.3 cap, max_dt_halvings 4. "
              + (f"Fastest PySPH scheme by median: {fastest}." if fastest else "No PySPH run finished."))
-    common.write("peers_repeats", dict(l0=args.l0, cores=args.cores, t_end=args.t_end, repeats=args.repeats,
+    common.write(args.name, dict(l0=args.l0, cores=args.cores, t_end=args.t_end, repeats=args.repeats,
                                        fastest_pysph=fastest, codes=summary),
                  ["code", "runs", "median s per sim s", "range", "front vs K&O MPS (L)", "fastest PySPH median / this"],
                  rows, notes)
