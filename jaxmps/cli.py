@@ -254,11 +254,13 @@ def _cmd_plot(args) -> int:
 
 def _cmd_scenes(args) -> int:
     from .scenes import SCENES, scene_options
+    from .spec import RESOLVED_BY_SCENE
 
     for name, fn in SCENES.items():
         print(f"{name}: {(fn.__doc__ or '').strip().splitlines()[0]}")
         for key, default in scene_options(name).items():
-            print(f"    {key} = {default!r}")
+            resolved = f"  # {RESOLVED_BY_SCENE[key]}" if key in RESOLVED_BY_SCENE else ""
+            print(f"    {key} = {default!r}{resolved}")
     return 0
 
 

@@ -32,6 +32,12 @@ curve); still water keeps its bottom pressure and spurious speed (``benchmarks/c
 ``benchmarks/results/cg_tolerance.md``)."""
 SOLID_CG_TOL = 1e-5
 """``cg_tol`` in scenes with solids, where every granular table was measured with it."""
+RESOLVED_BY_SCENE = {
+    "cg_tol": f"{FLUID_CG_TOL:g} without solids, {SOLID_CG_TOL:g} with them",
+    "source_time": f"{FLUID_SOURCE_TIME_COEFFICIENT} sqrt(l0 / 9.81 m/s²) without solids, the per-step source_gamma with them",
+    "virtual_pressure": "'ghost' without solids, 'zero' with them (or under free_surface='dirichlet')",
+}
+"""What the spec settings whose default is ``None`` or ``"auto"`` resolve to (``jaxmps scenes`` prints it)."""
 FRICTION_MODELS = ("none", "stacking", "pressure")
 FRICTION_STAGES = ("projected", "explicit", "implicit", "pairwise", "viscoplastic")
 FREE_SURFACES = ("virtual", "dirichlet")

@@ -52,6 +52,14 @@ def test_help_lists_scenes(capsys):
     assert "dam-break" in out and "hydrostatic" in out and "--set" in out
 
 
+def test_scenes_lists_options_and_what_auto_defaults_resolve_to(capsys):
+    assert main(["scenes"]) == 0
+    out = capsys.readouterr().out
+    assert "dam-break:" in out and "    mu = " in out
+    assert "    cg_tol = None  # 0.0003 without solids, 1e-05 with them" in out
+    assert "    virtual_pressure = 'auto'  # 'ghost' without solids" in out
+
+
 def test_parse_value_types():
     assert parse_value("true", False) is True
     assert parse_value("3", 1) == 3
