@@ -13,7 +13,10 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
 
 def parse_value(text: str, default):
@@ -124,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--vmap-width", default="auto", metavar="auto|all|N",
                     help="members stepped in lockstep under vmap (default auto: one per device on CPUs, where a "
                          "wide vmap is slower than a loop; the whole batch on GPUs)")
+    sw.add_argument("--host-devices", type=int, default=None, metavar="N",
+                    help="on a CPU, start JAX with N host devices so N members run at once, one per core "
+                         "(default: the usable cores; 1: one device; ignored where XLA_FLAGS already sets "
+                         f"{HOST_DEVICE_FLAG} or the batch runs on GPUs)")
 
     cal = sub.add_parser(
         "calibrate", help="fit traced parameters (mu, c_w, ...) to measured observables by gradient descent",
@@ -195,7 +202,43 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def host_device_environment(n: int) -> dict | None:
+    """The environment under which JAX has ``n`` CPU devices, or None where there is nothing to change:
+    ``n`` is 1, ``XLA_FLAGS`` already sets the count, the default backend is not the CPU, or JAX
+    has ``n`` devices already."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n <= 1 or HOST_DEVICE_FLAG in flags:
+        return None
+    import jax
+
+    if jax.default_backend() != "cpu" or len(jax.devices()) >= n:
+        return None
+    return {**os.environ, "XLA_FLAGS": f"{flags} {HOST_DEVICE_FLAG}={n}".strip()}
+
+
 def _cmd_sweep(args) -> int:
+    n_host = usable_cores() if args.host_devices is None else args.host_devices
+    if n_host < 1:
+        raise ValueError(f"--host-devices={n_host}: give a positive number of devices (1: one device)")
+    env = host_device_environment(n_host)
+    if env is not None:
+        if args.argv is not None:
+            # JAX started with one CPU device when jax-md was imported; the count is read only then
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.execve(sys.executable, [sys.executable, "-m", "jaxmps.cli", *args.argv], env)
+        print(f"jaxmps: sweeping on one CPU device; to run {n_host} members at once start Python with "
+              f"XLA_FLAGS={HOST_DEVICE_FLAG}={n_host}", file=sys.stderr)
+    import jax
+
     from .sweep import parse_grid, plot_sweep, sweep
 
     options = parse_sets(args.scene, args.set)
@@ -212,7 +255,8 @@ def _cmd_sweep(args) -> int:
     rows = sweep(args.scene, grid, args.t_end, out_dir=out, batch_size=args.batch_size,
                  vmap_width=None if width == "all" else width, **options)
     plot_sweep(out, rows, list(grid))
-    print(f"jaxmps: {len(rows)} members -> {out}/sweep.csv, sweep.h5, sweep.png")
+    print(f"jaxmps: {len(rows)} members on {len(jax.devices())} {jax.default_backend()} device(s) -> "
+          f"{out}/sweep.csv, sweep.h5, sweep.png")
     return 0
 
 
@@ -267,6 +311,8 @@ def _cmd_scenes(args) -> int:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # the command line as typed (a console script or python -m): a sweep may re-start with more host devices
+    args.argv = sys.argv[1:] if argv is None else None
     try:
         return {"run": _cmd_run, "plot": _cmd_plot, "scenes": _cmd_scenes, "sweep": _cmd_sweep,
                 "calibrate": _cmd_calibrate}[args.command](args)

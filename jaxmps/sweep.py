@@ -15,9 +15,17 @@ take the same number of steps: members that come to rest early keep being
 stepped (cheaply, since their pressure solve is warm) until the batch ends —
 under ``vmap`` a member cannot leave the compiled loop early.
 
-On CPUs the members of a batch run one device-width group at a time inside the
-same compiled program (``lax.map`` over ``vmap``-ped groups, see
-:func:`jaxmps.rollout.default_vmap_width`): there a wide ``vmap`` is slower than a loop.
+Each device runs its own block of the batch (``shard_map``): members are
+independent, so the devices never wait for each other. Within a device, on
+CPUs the members run one after another inside the compiled program (``lax.map``,
+see :func:`jaxmps.rollout.default_vmap_width`): there a wide ``vmap`` is slower
+than a loop; elsewhere the device's whole block is ``vmap``-ped.
+
+A CPU is one JAX device unless told otherwise: ``jaxmps sweep`` starts JAX with
+one host device per usable core (``--host-devices``); from Python, set
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` in the environment before
+importing jaxmps (importing jax-md starts the JAX backend). On 2 cores that runs a sweep 1.7x as
+fast as a serial loop (``benchmarks/sweep_throughput.py``).
 """
 
 from __future__ import annotations
@@ -118,6 +126,35 @@ def batch_runner(spec, search, n_steps: int, state, nbrs, width: int):
     return make_batch_runner(make_member, width)
 
 
+def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, mesh: Mesh):
+    """:func:`batch_runner` with the batch split over ``mesh``'s ``"batch"`` axis (jit it).
+
+    Each device runs its own block of ``size / devices`` members (``shard_map``), in groups of
+    ``width / devices`` lockstep members. Members are independent, so the devices never talk
+    to each other: one rebuild decision per group within a device, each device's CG loop ending
+    with its own slowest member. Under a plain ``jit`` of the vmapped batch sharded over the
+    devices, every step's rebuild decision and every CG iteration's convergence test became a
+    collective across them; on 2 CPU host devices that made a sweep 0.75x a serial loop,
+    this 1.7x (``benchmarks/sweep_throughput.py``).
+    """
+    local = batch_runner(spec, search, n_steps, state, nbrs, max(1, width // mesh.size))
+    return _shard_map(local, mesh)
+
+
+def _shard_map(f, mesh: Mesh):
+    """``shard_map`` of ``f`` over the leading (batch) axis of every input and output."""
+    try:  # jax >= 0.7
+        from jax import shard_map
+
+        options = dict(check_vma=False)
+    except ImportError:  # pragma: no cover - older jax
+        from jax.experimental.shard_map import shard_map
+
+        options = dict(check_rep=False)
+    spec = PartitionSpec("batch")
+    return shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, **options)
+
+
 def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size: int | None = None,
           shard: bool = True, vmap_width: int | None | str = "auto", **scene_options) -> list[dict]:
     """Runs every combination of ``grid`` values of scene ``scene_name`` to ``t_end``.
@@ -172,10 +209,12 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
         params = _batched_params(scene.params, padded)
         while True:
             nbrs = search.allocate(scene.state.position, extra_capacity=extra)
-            run = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width))
             if shard and n_dev > 1:
-                sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
-                params = jax.device_put(params, sharding)
+                mesh = _mesh()
+                run = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, mesh))
+                params = jax.device_put(params, NamedSharding(mesh, PartitionSpec("batch")))
+            else:
+                run = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width))
             final, flags = run(params)
             flags = np.asarray(flags)
             if np.any(flags & NEIGHBOR_OVERFLOW):
@@ -187,11 +226,11 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
             row = dict(member, **final_observables(scene, pos[i], vel[i]), flags=int(flags[i]))
             results.append(row)
         if out_dir is not None:
-            _write(out_dir, grid, results, scene)
+            _write(out_dir, grid, results, scene, n_dev)
     return results
 
 
-def _write(out_dir, grid, rows, scene):
+def _write(out_dir, grid, rows, scene, n_devices: int = 1):
     import h5py
 
     from .io import atomic_file
@@ -207,6 +246,8 @@ def _write(out_dir, grid, rows, scene):
             f[c] = np.asarray([r[c] for r in rows], float)
         f.attrs["scene"] = scene.name
         f.attrs["grid"] = str({k: list(v) for k, v in grid.items()})
+        f.attrs["devices"] = n_devices
+        f.attrs["platform"] = jax.default_backend()
 
 
 def plot_sweep(out_dir, rows: list[dict], parameters: list[str], observable: str | None = None) -> Path:

@@ -37,16 +37,42 @@ def test_vmapped_sweep_equals_a_serial_loop(vmap_width):
 
 
 def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
+    """Each device runs its block of the batch: one member at a time (the CPU default) or its whole block
+    vmapped (``vmap_width=None``, what a GPU runs)."""
     code = ("import json, jaxmps; from jaxmps.sweep import sweep; import jax; assert len(jax.devices()) == 4; "
-            f"print(json.dumps(sweep('dam-break', {GRID!r}, t_end=0.04, shard=True, **{SCENE!r})))")
+            f"print(json.dumps([sweep('dam-break', {GRID!r}, t_end=0.04, shard=True, vmap_width=w, **{SCENE!r}) "
+            "for w in ('auto', None)]))")
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    sharded = json.loads(out.stdout.strip().splitlines()[-1])
+    by_width = json.loads(out.stdout.strip().splitlines()[-1])
     plain = sweep("dam-break", GRID, t_end=0.04, shard=False, **SCENE)
-    for a, b in zip(sharded, plain):
-        for key in b:
-            assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+    for sharded in by_width:
+        assert len(sharded) == len(plain)
+        for a, b in zip(sharded, plain):
+            for key in b:
+                assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+
+
+def test_sweep_command_starts_one_host_device_per_core(tmp_path):
+    """``jaxmps sweep`` as typed re-starts JAX with a CPU device per usable core (the count is read when
+    JAX starts); ``--host-devices 1`` keeps one."""
+    import h5py
+
+    from jaxmps.cli import usable_cores
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    geometry = ["--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set", "tank_width=0.3",
+                "--set", "tank_height=0.3"]
+    for option, expected in (([], usable_cores()), (["--host-devices", "1"], 1)):
+        out = tmp_path / f"devices{expected}"
+        run = subprocess.run([sys.executable, "-m", "jaxmps.cli", "sweep", "dam-break", "--grid", "nu=1e-6,1e-2",
+                              "--t-end", "0.01", "--out", str(out), *geometry, *option],
+                             capture_output=True, text=True, env=env, timeout=600)
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert f"on {expected} cpu device" in run.stdout
+        with h5py.File(out / "sweep.h5") as f:
+            assert int(f.attrs["devices"]) == expected and len(f["nu"]) == 2
 
 
 def test_sweep_writes_csv_and_resumes_without_rerunning(tmp_path):
