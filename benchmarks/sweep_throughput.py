@@ -12,7 +12,7 @@ after another inside one compiled program on one device (``lax.map``, the plain 
 ``lax.map``), the batch split over the ``--host-devices`` CPU devices (default: one per usable
 core) with each device running its block one member after another (``shard_map``, what
 :func:`jaxmps.sweep` and ``jaxmps sweep`` do on a CPU), and a Python loop over a jitted rollout on
-one device. A batch smaller than the device count is padded with copies (the padding is not counted).
+one device. A batch smaller than the device count runs as 'map' does, as in :func:`jaxmps.sweep`.
 """
 
 from __future__ import annotations
@@ -81,8 +81,8 @@ def main():
         def run_map():
             return mapped(params)
 
-        def run_sharded():
-            return sharded(params_sharded)
+        def run_sharded():  # as jaxmps.sweep: a batch smaller than the devices runs on one
+            return sharded(params_sharded) if size >= n_dev else mapped(params)
 
         def run_loop():
             for m in members:

@@ -49,11 +49,12 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .physics.friction import MAX_CX
-from .rollout import default_vmap_width, make_batch_runner, make_rollout
+from .rollout import default_vmap_width, make_batch_runner, make_rollout, shard_over_batch
 from .scenes import Scene, build_scene
 from .step import ERROR_MESSAGES, NEIGHBOR_OVERFLOW
 
@@ -176,6 +177,7 @@ class EnsembleObjective:
     positions: jax.Array
     checkpoint_every: int | None
     vmap_width: int | None | str = "auto"
+    shard: bool = True
     extra_capacity: int = 8
     evaluations: int = 0
     member_rollouts: int = 0
@@ -191,10 +193,11 @@ class EnsembleObjective:
         base = scene.params
         fit = self.fit
         width = default_vmap_width(1) if self.vmap_width == "auto" else self.vmap_width
+        n_dev = self.devices
+        if n_dev > 1 and width is not None:
+            width = max(1, width // n_dev)  # lockstep members within each device's block
 
-        def ensemble(theta):
-            params = base.replace(**{name: theta[i].astype(getattr(base, name).dtype) for i, name in enumerate(fit)})
-
+        def run_members(params, positions):
             def make_member(axis_name):
                 rollout = make_rollout(scene.spec, search, self.n_steps, checkpoint_every=self.checkpoint_every,
                                        axis_name=axis_name)
@@ -204,7 +207,16 @@ class EnsembleObjective:
                     return jnp.stack([f(state.position, state.velocity) for f in fns]), flags
                 return member
 
-            values, flags = make_batch_runner(make_member, width, "ensemble")(self.positions)
+            return make_batch_runner(make_member, width, "ensemble")(positions)
+
+        if n_dev > 1:
+            # each device its own block of members; the parameters (and their tangents) replicated
+            mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+            run_members = shard_over_batch(run_members, mesh, in_specs=(PartitionSpec(), PartitionSpec("batch")))
+
+        def ensemble(theta):
+            params = base.replace(**{name: theta[i].astype(getattr(base, name).dtype) for i, name in enumerate(fit)})
+            values, flags = run_members(params, self.positions)
             mean = jnp.mean(values, axis=0)
             return mean, (mean, values, flags)
 
@@ -217,6 +229,12 @@ class EnsembleObjective:
             return 0.5 * jnp.sum(r * r), aux
 
         self._loss_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+    @property
+    def devices(self) -> int:
+        """Devices the members are split over: all of them where ``shard`` and they divide the ensemble."""
+        n_dev = len(jax.devices())
+        return n_dev if self.shard and n_dev > 1 and self.positions.shape[0] % n_dev == 0 else 1
 
     def _call(self, name, theta, *args):
         """Runs the compiled function ``name``; on neighbour overflow, reallocates larger and re-runs."""
@@ -261,8 +279,13 @@ class EnsembleObjective:
 
 def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str], t_end: float, *, members: int = 4,
                    amplitude: float = 0.05, seed: int = 0, checkpoint_every: int | None = None,
-                   vmap_width: int | None | str = "auto", tangent_tol: float | None = 1e-3) -> EnsembleObjective:
+                   vmap_width: int | None | str = "auto", tangent_tol: float | None = 1e-3,
+                   shard: bool = True) -> EnsembleObjective:
     """Builds the :class:`EnsembleObjective` of ``scene`` after ``t_end`` seconds.
+
+    ``shard``: split the members over every device (``shard_map``) where their number divides
+    the ensemble; on a CPU started with one host device per core (``jaxmps calibrate`` does) the
+    members of a 2-core machine run two at a time.
 
     ``tangent_tol`` is the relative residual of the pressure equation's derivative solves
     (``SolverSpec.cg_tangent_tol``; ``None`` keeps the scene's). At 1e-3 rather than the pressure's
@@ -289,7 +312,8 @@ def make_objective(scene: Scene, fit: Sequence[str], observables: Sequence[str],
         raise ValueError(f"vmap_width={vmap_width!r}: must be a positive divisor of members ({members}), "
                          f"None (all members in lockstep) or 'auto'")
     return EnsembleObjective(scene, tuple(fit), tuple(observables), n_steps,
-                             perturbed_positions(scene, members, amplitude, seed), checkpoint_every, vmap_width)
+                             perturbed_positions(scene, members, amplitude, seed), checkpoint_every, vmap_width,
+                             shard)
 
 
 # --------------------------------------------------------------------------- identifiability
@@ -675,7 +699,7 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
                                                        for k, v in scene_options.items()},
                       t_end=t_end, n_steps=n_steps, members=members, amplitude=amplitude, seed=seed, method=method,
                       jacobian=jacobian, mode=mode, tol=tol, scales=dict(zip(observables, scale.tolist())), max_iter=max_iter,
-                      dtype=str(scene.params.mu.dtype)))
+                      dtype=str(scene.params.mu.dtype), devices=objective.devices, platform=jax.default_backend()))
     if verify:
         check = make_objective(scene, fit, observables, t_end, members=members, amplitude=amplitude, seed=seed + 1)
         mean, members_values = check.value(theta_of(z))

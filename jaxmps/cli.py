@@ -17,6 +17,9 @@ import os
 import sys
 
 HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+HOST_DEVICES_HELP = ("on a CPU, start JAX with N host devices so N members run at once, one per core (default: the "
+                     f"usable cores; 1: one device; ignored where XLA_FLAGS already sets {HOST_DEVICE_FLAG} or the "
+                     "members run on GPUs)")
 
 
 def parse_value(text: str, default):
@@ -127,10 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--vmap-width", default="auto", metavar="auto|all|N",
                     help="members stepped in lockstep under vmap (default auto: one per device on CPUs, where a "
                          "wide vmap is slower than a loop; the whole batch on GPUs)")
-    sw.add_argument("--host-devices", type=int, default=None, metavar="N",
-                    help="on a CPU, start JAX with N host devices so N members run at once, one per core "
-                         "(default: the usable cores; 1: one device; ignored where XLA_FLAGS already sets "
-                         f"{HOST_DEVICE_FLAG} or the batch runs on GPUs)")
+    sw.add_argument("--host-devices", type=int, default=None, metavar="N", help=HOST_DEVICES_HELP)
 
     cal = sub.add_parser(
         "calibrate", help="fit traced parameters (mu, c_w, ...) to measured observables by gradient descent",
@@ -157,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--verify", action="store_true", help="re-simulate the fit with fresh perturbations")
     cal.add_argument("--float64", action="store_true")
     cal.add_argument("--out", default=None, help="output folder (default runs/SCENE-calibration)")
+    cal.add_argument("--host-devices", type=int, default=None, metavar="N", help=HOST_DEVICES_HELP)
 
     sub.add_parser("scenes", help="list the scenes and every option with its default")
     return parser
@@ -224,19 +225,26 @@ def host_device_environment(n: int) -> dict | None:
     return {**os.environ, "XLA_FLAGS": f"{flags} {HOST_DEVICE_FLAG}={n}".strip()}
 
 
-def _cmd_sweep(args) -> int:
+def _use_host_devices(args) -> None:
+    """Re-starts this command with ``--host-devices`` CPU devices where JAX has fewer (see
+    :func:`host_device_environment`); called in-process (``main(argv)``), says how instead."""
     n_host = usable_cores() if args.host_devices is None else args.host_devices
     if n_host < 1:
         raise ValueError(f"--host-devices={n_host}: give a positive number of devices (1: one device)")
     env = host_device_environment(n_host)
-    if env is not None:
-        if args.argv is not None:
-            # JAX started with one CPU device when jax-md was imported; the count is read only then
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os.execve(sys.executable, [sys.executable, "-m", "jaxmps.cli", *args.argv], env)
-        print(f"jaxmps: sweeping on one CPU device; to run {n_host} members at once start Python with "
-              f"XLA_FLAGS={HOST_DEVICE_FLAG}={n_host}", file=sys.stderr)
+    if env is None:
+        return
+    if args.argv is not None:
+        # JAX started with one CPU device when jax-md was imported; the count is read only then
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, [sys.executable, "-m", "jaxmps.cli", *args.argv], env)
+    print(f"jaxmps: running on one CPU device; to run {n_host} members at once start Python with "
+          f"XLA_FLAGS={HOST_DEVICE_FLAG}={n_host}", file=sys.stderr)
+
+
+def _cmd_sweep(args) -> int:
+    _use_host_devices(args)
     import jax
 
     from .sweep import parse_grid, plot_sweep, sweep
@@ -261,6 +269,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_calibrate(args) -> int:
+    _use_host_devices(args)
     import jax
 
     if args.float64:
@@ -282,6 +291,8 @@ def _cmd_calibrate(args) -> int:
     out = args.out or f"runs/{args.scene}-calibration"
     result = calibrate(args.scene, targets, args.fit, t_end=args.t_end, members=args.members, max_iter=args.max_iter,
                        tol=args.tol, method=args.method, jacobian=args.jacobian, verify=args.verify, out_dir=out, **options)
+    print(f"jaxmps: {args.members} members split over {result.settings['devices']} "
+          f"{result.settings['platform']} device(s)")
     print(f"jaxmps: fitted {result.fitted} in {result.iterations} iterations ({result.evaluations} evaluations, "
           f"{result.wall_time_s:.1f} s); {result.identifiability['message']}")
     print(f"jaxmps: wrote {out}/calibration.json and calibration.png")

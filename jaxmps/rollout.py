@@ -305,6 +305,27 @@ def make_batch_runner(make_member: Callable, width: int | None, axis_name: str =
     return run
 
 
+def shard_over_batch(f: Callable, mesh, in_specs=None, out_specs=None) -> Callable:
+    """``shard_map`` of ``f`` over the mesh axis ``"batch"``: each device runs ``f`` on its own block.
+
+    ``in_specs`` / ``out_specs`` default to every input and output split along its leading (batch)
+    axis. For independent members (a sweep, an ensemble) the blocks never communicate, unlike a
+    ``jit`` of a vmapped batch laid out over the devices, which turns every per-step decision
+    taken across the batch (the neighbour rebuild, a while-loop's exit) into a collective.
+    """
+    try:  # jax >= 0.7
+        from jax import shard_map
+
+        options = dict(check_vma=False)
+    except ImportError:  # pragma: no cover - older jax
+        from jax.experimental.shard_map import shard_map
+
+        options = dict(check_rep=False)
+    batch = jax.sharding.PartitionSpec("batch")
+    return shard_map(f, mesh=mesh, in_specs=batch if in_specs is None else in_specs,
+                     out_specs=batch if out_specs is None else out_specs, **options)
+
+
 @functools.lru_cache(maxsize=32)
 def _cached_search(spec, capacity_multiplier: float) -> NeighborSearch:
     # One search per (spec, head-room): its functions are static fields of every list it allocates,

@@ -44,7 +44,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .params import Params
-from .rollout import default_vmap_width, make_batch_runner, make_rollout
+from .rollout import default_vmap_width, make_batch_runner, make_rollout, shard_over_batch
 from .scenes import build_scene
 from .step import NEIGHBOR_OVERFLOW
 
@@ -138,21 +138,7 @@ def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, me
     this 1.7x (``benchmarks/sweep_throughput.py``).
     """
     local = batch_runner(spec, search, n_steps, state, nbrs, max(1, width // mesh.size))
-    return _shard_map(local, mesh)
-
-
-def _shard_map(f, mesh: Mesh):
-    """``shard_map`` of ``f`` over the leading (batch) axis of every input and output."""
-    try:  # jax >= 0.7
-        from jax import shard_map
-
-        options = dict(check_vma=False)
-    except ImportError:  # pragma: no cover - older jax
-        from jax.experimental.shard_map import shard_map
-
-        options = dict(check_rep=False)
-    spec = PartitionSpec("batch")
-    return shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, **options)
+    return shard_over_batch(local, mesh)
 
 
 def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size: int | None = None,
@@ -191,7 +177,8 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
     todo = [m for m in members if key(m) not in finished]
     n_steps = max(1, int(round(t_end / float(scene.params.dt))))
     search = make_neighbor_search(scene.spec)
-    n_dev = len(jax.devices()) if shard else 1
+    # a batch smaller than the devices runs on one: padding it would only slow its members down
+    n_dev = len(jax.devices()) if shard and len(todo) >= len(jax.devices()) else 1
     size = batch_size or len(todo) or 1
     size = int(math.ceil(size / n_dev) * n_dev)
     width = default_vmap_width(n_dev) if vmap_width == "auto" else vmap_width

@@ -221,3 +221,37 @@ def test_plateau_probe_steps_out_to_the_first_lower_loss_and_gives_up_on_a_flat_
     flat_calls = []
     assert _probe(lambda z: flat_calls.append(1) or (None, 2.0), np.array([0.0, 0.0]), 2.0) is None
     assert len(flat_calls) == 2 * len(PROBE_STEPS) * 2  # bounded: both signs, every step, every parameter
+
+
+def test_members_split_over_two_host_devices_give_the_same_derivatives():
+    """Each device runs its block of the ensemble (``shard_map``): value, forward Jacobian and reverse
+    gradient equal the one-device ones."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = f"""
+import json, numpy as np, jax, jaxmps
+from jaxmps.calibrate import make_objective
+assert len(jax.devices()) == 2
+scene = jaxmps.build_scene("granular-collapse", mu=0.5, **{SMALL!r})
+forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
+reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10)
+assert forward.devices == reverse.devices == 2
+mean, jac, values = forward.jacobian(np.array([0.5, 1.0]))
+loss, _, grad = reverse.loss_and_grad(np.array([0.5, 1.0]), mean - 0.01, np.array([0.01]))
+print(json.dumps(dict(values=values.tolist(), jac=jac.tolist(), grad=grad.tolist())))
+"""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    split = json.loads(out.stdout.strip().splitlines()[-1])
+    scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
+    forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
+    reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10)
+    mean, jac, values = forward.jacobian(np.array([0.5, 1.0]))
+    loss, _, grad = reverse.loss_and_grad(np.array([0.5, 1.0]), mean - 0.01, np.array([0.01]))
+    np.testing.assert_allclose(split["values"], values, rtol=1e-5)
+    np.testing.assert_allclose(split["jac"], jac, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(split["grad"], grad, rtol=1e-4, atol=1e-7)
