@@ -120,8 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
                                     "over all devices; writes sweep.csv (a row per member), sweep.h5 and sweep.png "
                                     "into --out, and resumes from what sweep.csv already holds.")
     sw.add_argument("scene")
-    sw.add_argument("--grid", action="append", required=True, metavar="NAME=START:STOP:COUNT|V1,V2,...",
-                    help="a traced parameter to vary (rho, nu, mu, c_w, c_x); repeatable")
+    sw.add_argument("--grid", action="append", default=[], metavar="NAME=START:STOP:COUNT|V1,V2,...",
+                    help="a traced parameter to vary (rho, nu, mu, c_w, c_x); repeatable; every combination "
+                         "is one member")
+    sw.add_argument("--samples", default=None, metavar="FILE.csv",
+                    help="instead of --grid: a CSV with a header of parameter names and one member per row "
+                         "(e.g. parameter sets drawn at random)")
+    sw.add_argument("--observable", action="append", default=None, metavar="NAME",
+                    help="an observable to report (runout_m, final_height_m, repose_angle_deg, ...); repeatable; "
+                         "default all")
     sw.add_argument("--t-end", type=float, required=True, help="simulated time of every member (s)")
     sw.add_argument("--out", default=None, help="output folder (default runs/SCENE-sweep)")
     sw.add_argument("--l0", type=float, default=None)
@@ -252,7 +259,19 @@ def _cmd_sweep(args) -> int:
     options = parse_sets(args.scene, args.set)
     if args.l0 is not None:
         options["l0"] = args.l0
-    grid = dict(parse_grid(g) for g in args.grid)
+    if bool(args.grid) == bool(args.samples):
+        raise ValueError("give the members either as --grid NAME=VALUES (repeatable) or as --samples FILE.csv")
+    if args.samples:
+        import csv
+
+        with open(args.samples, newline="") as fh:
+            try:
+                grid = [{k.strip(): float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+            except (TypeError, ValueError):
+                raise ValueError(f"--samples {args.samples}: every cell must be a number under a header of "
+                                 f"parameter names") from None
+    else:
+        grid = dict(parse_grid(g) for g in args.grid)
     out = args.out or f"runs/{args.scene}-sweep"
     width = args.vmap_width
     if width not in ("auto", "all"):
@@ -260,9 +279,9 @@ def _cmd_sweep(args) -> int:
             width = int(width)
         except ValueError:
             raise SystemExit(f"jaxmps sweep: --vmap-width={width!r}: give auto, all or a positive integer") from None
-    rows = sweep(args.scene, grid, args.t_end, out_dir=out, batch_size=args.batch_size,
+    rows = sweep(args.scene, grid, args.t_end, observables=args.observable, out_dir=out, batch_size=args.batch_size,
                  vmap_width=None if width == "all" else width, **options)
-    plot_sweep(out, rows, list(grid))
+    plot_sweep(out, rows, list(grid) if isinstance(grid, dict) else list(grid[0]))
     print(f"jaxmps: {len(rows)} members on {len(jax.devices())} {jax.default_backend()} device(s) -> "
           f"{out}/sweep.csv, sweep.h5, sweep.png")
     return 0

@@ -34,6 +34,7 @@ import csv
 import dataclasses
 import itertools
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 import jax
@@ -94,13 +95,57 @@ def parse_grid(text: str) -> tuple[str, list[float]]:
     return name, values
 
 
-def _members(grid: dict) -> list[dict]:
-    for name in grid:
+def _members(grid_or_samples) -> tuple[list[str], list[dict]]:
+    """``{name: [values]}`` (every combination) or ``[{name: value}, ...]`` (one member each) →
+    ``(names, members)``."""
+    if isinstance(grid_or_samples, Mapping):
+        names = list(grid_or_samples)
+        members = [dict(zip(names, combo)) for combo in itertools.product(*(grid_or_samples[n] for n in names))]
+    else:
+        members = [dict(m) for m in grid_or_samples]
+        names = list(members[0]) if members else []
+        for i, m in enumerate(members):
+            if set(m) != set(names):
+                raise ValueError(f"sample {i} sets {sorted(m)}, sample 0 sets {sorted(names)}: every sample must "
+                                 f"give the same parameters")
+    if not members:
+        raise ValueError("the sweep has no members: give at least one value for each parameter")
+    for name in names:
         if name not in SWEEPABLE:
             raise ValueError(f"cannot sweep {name!r}: only the traced parameters {SWEEPABLE} vary inside one compiled "
                              f"batch (geometry, l0 and dt change the program; run separate sweeps for those)")
-    names = list(grid)
-    return [dict(zip(names, combo)) for combo in itertools.product(*(grid[n] for n in names))]
+    return names, [{n: float(m[n]) for n in names} for m in members]
+
+
+MEMORY_FRACTION = 0.5  # of a device's free memory that one compiled batch may use
+
+
+def available_bytes_per_device(devices) -> int | None:
+    """Free memory of each device (bytes): the accelerator's own, or on CPUs the host's available
+    memory shared by its host devices; None where it cannot be read."""
+    stats = devices[0].memory_stats() if hasattr(devices[0], "memory_stats") else None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024 // len(devices)
+    except OSError:
+        pass
+    return None
+
+
+def compiled_bytes(compiled) -> int | None:
+    """Memory one device needs to run ``compiled`` (temporaries, arguments, outputs), from XLA's own
+    analysis; None where the backend gives none."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    return int(m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes)
 
 
 def _batched_params(base: Params, members: list[dict]) -> Params:
@@ -141,18 +186,23 @@ def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, me
     return shard_over_batch(local, mesh)
 
 
-def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size: int | None = None,
+def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None, batch_size: int | None = None,
           shard: bool = True, vmap_width: int | None | str = "auto", **scene_options) -> list[dict]:
-    """Runs every combination of ``grid`` values of scene ``scene_name`` to ``t_end``.
+    """Runs every member of ``grid`` (scene ``scene_name``) to ``t_end``.
 
     Args:
         scene_name: a registered scene.
-        grid: ``{parameter: [values]}``; every combination is one member.
+        grid: ``{parameter: [values]}`` (every combination is one member) or samples
+            ``[{parameter: value}, ...]`` (each one member, e.g. drawn at random).
         t_end: simulated time of every member (s).
+        observables: names of the final-state observables to report (see
+            :func:`final_observables`); default all of them.
         out_dir: if given, writes ``sweep.csv`` (a row per member: a column per parameter and
             per observable) and ``sweep.h5`` (the same columns as datasets), and
             resumes: members already in ``sweep.csv`` are not run again.
         batch_size: members per compiled batch (default: all, rounded up to the device count).
+            Either way a batch whose compiled program needs more than ``MEMORY_FRACTION`` of a
+            device's free memory (XLA's own memory analysis) is halved until it fits.
         shard: shard each batch over all devices along the batch axis.
         vmap_width: members stepped in lockstep under ``vmap``; a batch runs as ``lax.map`` over
             groups of this many (a multiple of the device count). ``None``: the whole batch at
@@ -166,13 +216,18 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} s: must be a positive finite time")
     scene = build_scene(scene_name, **scene_options)
-    members = _members(grid)
+    names, members = _members(grid)
+    if observables is not None:
+        known = list(final_observables(scene, np.asarray(scene.state.position), np.asarray(scene.state.velocity)))
+        unknown = [o for o in observables if o not in known]
+        if unknown:
+            raise ValueError(f"observables {unknown}: not reported for scene {scene_name!r}; choose from {known}")
     done: list[dict] = []
     csv_path = Path(out_dir) / "sweep.csv" if out_dir else None
     if csv_path is not None and csv_path.exists():
         with open(csv_path) as fh:
             done = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
-    key = lambda m: tuple(round(float(m[n]), 12) for n in grid)  # noqa: E731
+    key = lambda m: tuple(round(float(m[n]), 12) for n in names)  # noqa: E731
     finished = {key(d) for d in done}
     todo = [m for m in members if key(m) not in finished]
     n_steps = max(1, int(round(t_end / float(scene.params.dt))))
@@ -188,36 +243,56 @@ def sweep(scene_name: str, grid: dict, t_end: float, *, out_dir=None, batch_size
             raise ValueError(f"vmap_width={vmap_width!r}: must be a positive multiple of the device count ({n_dev}) "
                              f"that divides the batch size ({size}); or None for the whole batch")
         width = size
-    extra = 8
+    mesh = _mesh() if n_dev > 1 else None
+
+    def put(batch):
+        padded = batch + [batch[-1]] * (size - len(batch))  # pad to the batch size
+        params = _batched_params(scene.params, padded)
+        return params if mesh is None else jax.device_put(params, NamedSharding(mesh, PartitionSpec("batch")))
+
+    def compile_batch(nbrs, params):
+        if mesh is None:
+            runner = batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width)
+        else:
+            runner = sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, mesh)
+        return jax.jit(runner).lower(params).compile()
+
+    extra, run, free = 8, None, available_bytes_per_device(jax.devices()[:n_dev])
     results = list(done)
     while todo:
-        batch, todo = todo[:size], todo[size:]
-        padded = batch + [batch[-1]] * (size - len(batch))  # pad to a multiple of the device count
-        params = _batched_params(scene.params, padded)
-        while True:
+        batch = todo[:size]
+        params = put(batch)
+        if run is None:
             nbrs = search.allocate(scene.state.position, extra_capacity=extra)
-            if shard and n_dev > 1:
-                mesh = _mesh()
-                run = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, mesh))
-                params = jax.device_put(params, NamedSharding(mesh, PartitionSpec("batch")))
-            else:
-                run = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width))
-            final, flags = run(params)
-            flags = np.asarray(flags)
-            if np.any(flags & NEIGHBOR_OVERFLOW):
-                extra += max(8, nbrs.idx.shape[1] // 4)
+            run = compile_batch(nbrs, params)
+            need = compiled_bytes(run)
+            if need is not None and free is not None and need > MEMORY_FRACTION * free and size > n_dev:
+                # lockstep members multiply the memory (each device's whole block under vmap): halve the batch
+                size = max(n_dev, size // 2 // n_dev * n_dev)
+                width = min(width, size)
+                while size % width:
+                    width -= n_dev
+                run = None
                 continue
-            break
+        final, flags = run(params)
+        flags = np.asarray(flags)
+        if np.any(flags & NEIGHBOR_OVERFLOW):
+            extra += max(8, nbrs.idx.shape[1] // 4)
+            run = None  # reallocate larger and re-run this batch
+            continue
+        todo = todo[len(batch):]
         pos, vel = np.asarray(final.position), np.asarray(final.velocity)
         for i, member in enumerate(batch):
-            row = dict(member, **final_observables(scene, pos[i], vel[i]), flags=int(flags[i]))
-            results.append(row)
+            values = final_observables(scene, pos[i], vel[i])
+            if observables is not None:
+                values = {o: values[o] for o in observables}
+            results.append(dict(member, **values, flags=int(flags[i])))
         if out_dir is not None:
-            _write(out_dir, grid, results, scene, n_dev)
+            _write(out_dir, grid, results, scene, n_dev, size)
     return results
 
 
-def _write(out_dir, grid, rows, scene, n_devices: int = 1):
+def _write(out_dir, grid, rows, scene, n_devices: int = 1, batch_size: int | None = None):
     import h5py
 
     from .io import atomic_file
@@ -232,34 +307,61 @@ def _write(out_dir, grid, rows, scene, n_devices: int = 1):
         for c in columns:
             f[c] = np.asarray([r[c] for r in rows], float)
         f.attrs["scene"] = scene.name
-        f.attrs["grid"] = str({k: list(v) for k, v in grid.items()})
+        if isinstance(grid, Mapping):
+            f.attrs["grid"] = str({k: list(v) for k, v in grid.items()})
+        else:
+            f.attrs["samples"] = len(grid)
         f.attrs["devices"] = n_devices
+        f.attrs["batch_size"] = batch_size or len(rows)
         f.attrs["platform"] = jax.default_backend()
 
 
 def plot_sweep(out_dir, rows: list[dict], parameters: list[str], observable: str | None = None) -> Path:
-    """``sweep.png``: an observable against the first parameter, one line per value of the second;
-    ``tan θ = μ`` is drawn for reference when plotting a repose angle against ``mu``."""
+    """``sweep.png``: an observable against the first parameter, one line per value of the second
+    (``tan θ = μ`` drawn for reference when plotting a repose angle against ``mu``), and beside it
+    a heatmap over the first two parameters when the members fill their grid. Members that do not
+    (samples) are drawn as points, coloured by the second parameter."""
     from matplotlib.figure import Figure
 
+    columns = [c for c in rows[0] if c not in parameters and c != "flags"]
     if observable is None:
-        observable = "repose_angle_deg" if "repose_angle_deg" in rows[0] else "runout_m"
-    fig = Figure(figsize=(6, 4))
-    ax = fig.subplots()
+        observable = next((c for c in ("repose_angle_deg", "runout_m") if c in columns), columns[0])
     first = parameters[0]
-    groups = sorted({r[parameters[1]] for r in rows}) if len(parameters) > 1 else [None]
-    for g in groups:
-        sel = sorted((r for r in rows if g is None or r[parameters[1]] == g), key=lambda r: r[first])
-        label = None if g is None else f"{parameters[1]} = {g:g}"
-        ax.plot([r[first] for r in sel], [r[observable] for r in sel], "o-", label=label)
+    second = parameters[1] if len(parameters) > 1 else None
+    xs = sorted({r[first] for r in rows})
+    ys = sorted({r[second] for r in rows}) if second else [None]
+    full_grid = second is not None and len(rows) == len(xs) * len(ys) and len(xs) > 1 and len(ys) > 1
+    lines = second is None or full_grid or len(ys) <= 8
+    fig = Figure(figsize=(11, 4) if full_grid else (6, 4))
+    axes = fig.subplots(1, 2 if full_grid else 1, squeeze=False)[0]
+    ax = axes[0]
+    if lines:
+        for g in ys:
+            sel = sorted((r for r in rows if g is None or r[second] == g), key=lambda r: r[first])
+            label = None if g is None else f"{second} = {g:g}"
+            ax.plot([r[first] for r in sel], [r[observable] for r in sel], "o-", label=label)
+    else:
+        points = ax.scatter([r[first] for r in rows], [r[observable] for r in rows], c=[r[second] for r in rows])
+        fig.colorbar(points, ax=ax, label=second)
     if observable == "repose_angle_deg" and first == "mu":
-        mu = np.linspace(min(r["mu"] for r in rows), max(r["mu"] for r in rows), 50)
+        mu = np.linspace(min(xs), max(xs), 50)
         ax.plot(mu, np.degrees(np.arctan(mu)), "k--", label="tan θ = μ (Glover 1995)")
     ax.set_xlabel(first)
     ax.set_ylabel(observable)
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
-        ax.legend()
+        ax.legend(fontsize=8)
+    if full_grid:
+        table = np.full((len(ys), len(xs)), np.nan)
+        for r in rows:
+            table[ys.index(r[second]), xs.index(r[first])] = r[observable]
+        heat = axes[1]
+        image = heat.imshow(table, origin="lower", aspect="auto", cmap="viridis")
+        heat.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs], rotation=45)
+        heat.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys])
+        heat.set_xlabel(first)
+        heat.set_ylabel(second)
+        fig.colorbar(image, ax=heat, label=observable)
     path = Path(out_dir) / "sweep.png"
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -110,3 +110,67 @@ def test_sweep_command_line(tmp_path, capsys):
     assert (tmp_path / "sweep.png").stat().st_size > 0
     assert len((tmp_path / "sweep.csv").read_text().splitlines()) == 3
     assert main(["sweep", "dam-break", "--grid", "dt=1e-3", "--t-end", "0.02", "--out", str(tmp_path)]) == 2
+
+
+def test_samples_and_a_choice_of_observables(tmp_path):
+    """Members given one by one (e.g. drawn at random) run as the grid's do; ``observables`` picks columns."""
+    samples = [{"nu": 2e-3}, {"nu": 1e-6}]
+    rows = sweep("dam-break", samples, t_end=0.02, observables=["runout_m"], shard=False, out_dir=tmp_path, **SCENE)
+    grid_rows = sweep("dam-break", {"nu": [1e-6, 2e-3]}, t_end=0.02, shard=False, **SCENE)
+    assert [set(r) for r in rows] == [{"nu", "runout_m", "flags"}] * 2
+    by_nu = {r["nu"]: r for r in grid_rows}
+    for r in rows:
+        assert r["runout_m"] == pytest.approx(by_nu[r["nu"]]["runout_m"], rel=1e-6)
+    with pytest.raises(ValueError, match="repose_angle_deg"):
+        sweep("dam-break", samples, t_end=0.02, observables=["repose_angle_deg"], **SCENE)
+    with pytest.raises(ValueError, match="same parameters"):
+        sweep("dam-break", [{"nu": 1e-6}, {"mu": 0.3}], t_end=0.02, **SCENE)
+
+
+def test_a_batch_too_big_for_memory_is_split(tmp_path, monkeypatch):
+    """With almost no free memory reported, the whole-batch vmap (memory grows with its width) is halved
+    down to one member a batch; the members' results do not change."""
+    import importlib
+
+    import h5py
+
+    sweep_module = importlib.import_module("jaxmps.sweep")  # the attribute jaxmps.sweep is the function
+    whole = sweep("dam-break", GRID, t_end=0.02, shard=False, vmap_width=None, out_dir=tmp_path / "whole", **SCENE)
+    monkeypatch.setattr(sweep_module, "available_bytes_per_device", lambda devices: 1000)
+    split = sweep("dam-break", GRID, t_end=0.02, shard=False, vmap_width=None, out_dir=tmp_path / "split", **SCENE)
+    for name, expected in (("whole", len(GRID["nu"])), ("split", 1)):
+        with h5py.File(tmp_path / name / "sweep.h5") as f:
+            assert int(f.attrs["batch_size"]) == expected
+    for a, b in zip(split, whole):
+        for key in b:
+            assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+
+
+def test_sweep_command_line_with_samples_and_observables(tmp_path):
+    from jaxmps.cli import main
+
+    samples = tmp_path / "samples.csv"
+    samples.write_text("nu\n1e-6\n5e-3\n")
+    out = tmp_path / "out"
+    rc = main(["sweep", "dam-break", "--samples", str(samples), "--observable", "final_height_m", "--t-end", "0.02",
+               "--out", str(out), "--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2",
+               "--set", "tank_width=0.3", "--set", "tank_height=0.3"])
+    assert rc == 0
+    lines = (out / "sweep.csv").read_text().splitlines()
+    assert lines[0] == "nu,final_height_m,flags" and len(lines) == 3
+    assert main(["sweep", "dam-break", "--samples", str(samples), "--grid", "nu=1e-6", "--t-end", "0.02"]) == 2
+
+
+def test_sweep_plot_draws_a_heatmap_for_a_full_two_parameter_grid(tmp_path):
+    import matplotlib.image
+
+    from jaxmps.sweep import plot_sweep
+
+    grid = [dict(mu=m, c_w=c, repose_angle_deg=30 * m * c, flags=0) for m in (0.1, 0.3, 0.5) for c in (0.5, 0.65)]
+    rng = np.random.default_rng(0)
+    samples = [dict(mu=float(a), c_w=float(b), runout_m=float(a + b), flags=0) for a, b in rng.uniform(0.1, 0.8, (20, 2))]
+    widths = []
+    for rows in (grid, samples):
+        path = plot_sweep(tmp_path, rows, ["mu", "c_w"])
+        widths.append(matplotlib.image.imread(path).shape[1])
+    assert widths[0] > 1.5 * widths[1]  # the grid's figure has the heatmap beside the lines
