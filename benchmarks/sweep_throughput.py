@@ -6,13 +6,14 @@
 Throughput = members × simulated seconds per wall second, after compilation
 (each configuration is run once to compile, then timed ``--repeats`` times, the three ways
 interleaved, so a slow minute of the machine falls on all three; the tables give the medians). The scene is the
-paper's dam break at l0 = 1 cm with nu varied across members. Four ways to run
+paper's dam break at l0 = 1 cm with nu varied across members. Five ways to run
 a batch: the whole batch vmapped in lockstep on one device (``vmap_width=None``), members one
 after another inside one compiled program on one device (``lax.map``, the plain rollout under
 ``lax.map``), the batch split over the ``--host-devices`` CPU devices (default: one per usable
 core) with each device running its block one member after another (``shard_map``, what
 :func:`jaxmps.sweep` and ``jaxmps sweep`` do on a CPU), and a Python loop over a jitted rollout on
-one device. A batch smaller than the device count runs as 'map' does, as in :func:`jaxmps.sweep`.
+one device; and the same split with each device's whole block vmapped in lockstep (what a GPU
+runs). A batch smaller than the device count runs on one device, as in :func:`jaxmps.sweep`.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def main():
     mesh = Mesh(np.asarray(jax.devices()), ("batch",))
     n_dev = mesh.size
     sharded = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, n_dev, mesh))
+    sharded_vmaps = {}  # by batch size: each device's whole block vmapped (what a GPU runs)
     rows, results = [], []
     for size in [int(s) for s in args.sizes.split(",")]:
         members = [dict(nu=float(v)) for v in np.geomspace(1e-6, 1e-2, size)]
@@ -84,12 +86,20 @@ def main():
         def run_sharded():  # as jaxmps.sweep: a batch smaller than the devices runs on one
             return sharded(params_sharded) if size >= n_dev else mapped(params)
 
+        padded_size = len(padded)
+        if padded_size not in sharded_vmaps:
+            sharded_vmaps[padded_size] = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs,
+                                                                      padded_size, mesh))
+
+        def run_sharded_vmap():
+            return sharded_vmaps[padded_size](params_sharded) if size >= n_dev else batched(params)
+
         def run_loop():
             for m in members:
                 out = single(scene.params.replace(nu=jnp.asarray(m["nu"], scene.params.nu.dtype)))
             return out
 
-        ways = dict(vmap=run_vmap, map=run_map, sharded=run_sharded, loop=run_loop)
+        ways = dict(vmap=run_vmap, map=run_map, sharded=run_sharded, sharded_vmap=run_sharded_vmap, loop=run_loop)
         for run in ways.values():
             jax.block_until_ready(run())  # compile
         walls = {name: [] for name in ways}
@@ -100,18 +110,19 @@ def main():
                 walls[name].append(time.perf_counter() - t0)
                 if name == "vmap":
                     flags = out[1]
-        t_batch, t_map, t_sharded, t_loop = (float(np.median(walls[name])) for name in ways)
+        t_batch, t_map, t_sharded, t_sharded_vmap, t_loop = (float(np.median(walls[name])) for name in ways)
         sim = size * n_steps * float(scene.params.dt)
         r = dict(batch=size, wall_batch_s=t_batch, wall_map_s=t_map, wall_sharded_s=t_sharded, wall_loop_s=t_loop,
                  throughput_batch=sim / t_batch, throughput_map=sim / t_map, throughput_sharded=sim / t_sharded,
                  throughput_loop=sim / t_loop, speedup=t_loop / t_batch, speedup_map=t_loop / t_map,
-                 speedup_sharded=t_loop / t_sharded, overflow=bool(np.any(np.asarray(flags) & 1)),
+                 speedup_sharded=t_loop / t_sharded, wall_sharded_vmap_s=t_sharded_vmap,
+                 speedup_sharded_vmap=t_loop / t_sharded_vmap, overflow=bool(np.any(np.asarray(flags) & 1)),
                  walls_s=walls, speedup_sharded_range=[min(walls["loop"]) / max(walls["sharded"]),
                                                        max(walls["loop"]) / min(walls["sharded"])])
         results.append(r)
         rows.append([size, t_batch, t_map, t_sharded, t_loop, r["throughput_sharded"], r["throughput_loop"],
                      r["speedup"], r["speedup_map"], r["speedup_sharded"],
-                     "{:.2f}-{:.2f}".format(*r["speedup_sharded_range"])])
+                     "{:.2f}-{:.2f}".format(*r["speedup_sharded_range"]), r["speedup_sharded_vmap"]])
         print(rows[-1], flush=True)
     notes = (f"Medians of {args.repeats} timed calls of each way, interleaved; 'loop/sharded range': the smallest "
              f"and largest ratio any two of those calls give. "
@@ -121,13 +132,14 @@ def main():
              f"member's count). 'map': the members one after another inside one compiled program (lax.map over "
              f"the plain rollout) on one device. 'sharded': the batch split over {n_dev} CPU host devices "
              f"(shard_map, no communication between them), each device running its block as 'map' does: what "
-             f"jaxmps.sweep and 'jaxmps sweep' run on this CPU. 'loop': a Python loop over the jitted rollout "
+             f"jaxmps.sweep and 'jaxmps sweep' run on this CPU. 'sharded vmap': the same split with "
+             f"each device's whole block vmapped in lockstep (vmap_width=None, what a GPU runs). 'loop': a Python loop over the jitted rollout "
              f"on one device. All ways share the process's {n_dev} host devices and the machine's cores.")
     common.write("sweep_throughput", dict(sizes=results, particles=scene.state.n_particles, steps=n_steps,
                                           host_devices=n_dev),
                  ["batch", "wall vmap (s)", "wall map (s)", "wall sharded (s)", "wall loop (s)",
                   "member-sim-s per s (sharded)", "member-sim-s per s (loop)", "loop/vmap", "loop/map",
-                  "loop/sharded", "loop/sharded range"], rows, notes)
+                  "loop/sharded", "loop/sharded range", "loop/sharded vmap"], rows, notes)
 
 
 if __name__ == "__main__":
