@@ -24,8 +24,8 @@ than a loop; elsewhere the device's whole block is ``vmap``-ped.
 A CPU is one JAX device unless told otherwise: ``jaxmps sweep`` starts JAX with
 one host device per usable core (``--host-devices``); from Python, set
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` in the environment before
-importing jaxmps (importing jax-md starts the JAX backend). On 2 cores that runs a sweep 1.7x as
-fast as a serial loop (``benchmarks/sweep_throughput.py``).
+importing jaxmps (importing jax-md starts the JAX backend). On 2 cores that runs a sweep at
+1.1-1.7x a serial loop's throughput (``benchmarks/sweep_throughput.py``).
 """
 
 from __future__ import annotations
@@ -179,8 +179,8 @@ def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, me
     to each other: one rebuild decision per group within a device, each device's CG loop ending
     with its own slowest member. Under a plain ``jit`` of the vmapped batch sharded over the
     devices, every step's rebuild decision and every CG iteration's convergence test became a
-    collective across them; on 2 CPU host devices that made a sweep 0.75x a serial loop,
-    this 1.7x (``benchmarks/sweep_throughput.py``).
+    collective across them; on 2 CPU host devices that made a sweep of 8 members 0.75x a
+    serial loop, this 1.5-1.7x (``benchmarks/sweep_throughput.py``).
     """
     local = batch_runner(spec, search, n_steps, state, nbrs, max(1, width // mesh.size))
     return shard_over_batch(local, mesh)
