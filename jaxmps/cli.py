@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="members stepped in lockstep under vmap (default auto: one per device on CPUs, where a "
                          "wide vmap is slower than a loop; the whole batch on GPUs)")
     sw.add_argument("--host-devices", type=int, default=None, metavar="N", help=HOST_DEVICES_HELP)
+    sw.add_argument("--settle-speed", type=float, default=None, metavar="M_PER_S",
+                    help="stop each member once every moving particle is slower than this (checked every "
+                         "0.05 s, three checks in a row) instead of running it to --t-end; adds settled_at_s")
 
     cal = sub.add_parser(
         "calibrate", help="fit traced parameters (mu, c_w, ...) to measured observables by gradient descent",
@@ -280,7 +283,7 @@ def _cmd_sweep(args) -> int:
         except ValueError:
             raise SystemExit(f"jaxmps sweep: --vmap-width={width!r}: give auto, all or a positive integer") from None
     rows = sweep(args.scene, grid, args.t_end, observables=args.observable, out_dir=out, batch_size=args.batch_size,
-                 vmap_width=None if width == "all" else width, **options)
+                 vmap_width=None if width == "all" else width, settle_speed=args.settle_speed, **options)
     plot_sweep(out, rows, list(grid) if isinstance(grid, dict) else list(grid[0]))
     print(f"jaxmps: {len(rows)} members on {len(jax.devices())} {jax.default_backend()} device(s) -> "
           f"{out}/sweep.csv, sweep.h5, sweep.png")

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .neighbors import NeighborSearch, make_neighbor_search
+from .state import SOLID
 from .step import COURANT, ERROR_MESSAGES, NEIGHBOR_OVERFLOW, NONFINITE, make_step
 
 
@@ -234,6 +235,40 @@ def make_rollout(spec, search: NeighborSearch, n_steps: int, checkpoint_every: i
             if rest:
                 carry, _ = _advance(step_fn, carry, params, rest)
         return carry.state, carry.flags
+
+    return rollout
+
+
+def make_settling_rollout(spec, search: NeighborSearch, n_steps: int, check_every: int, settle_speed: float,
+                          quiet_checks: int = 3, axis_name: str | None = None) -> Callable:
+    """Forward-only ``rollout(state, nbrs, params) -> (final_state, flags, steps)`` that ends early at rest.
+
+    Every ``check_every`` steps the largest speed of a moving particle is compared with
+    ``settle_speed`` (m/s); the rollout ends at the ``quiet_checks``-th check in a row below it,
+    or after ``n_steps``. ``steps`` is the number taken. Under ``vmap`` a member that has come to
+    rest keeps its state while the others go on (a batched ``while_loop``): on one device a
+    lockstep batch still costs its slowest member's steps, members run one after another
+    (``lax.map``, the CPU default) each stop at their own.
+    """
+    step_fn = make_step(spec, search, axis_name)
+
+    def rollout(state, nbrs, params):
+        moving = state.kind <= SOLID
+
+        def cond(loop):
+            _, done, quiet = loop
+            return (done < n_steps) & (quiet < quiet_checks)
+
+        def body(loop):
+            c, done, quiet = loop
+            k = jnp.minimum(check_every, n_steps - done)
+            c, _, _ = _advance_frame(step_fn, c, params, k, 0.0, spec.l0, k, False)
+            speed = jnp.max(jnp.where(moving, jnp.linalg.norm(c.state.velocity, axis=-1), 0.0))
+            return c, done + k, jnp.where(speed < settle_speed, quiet + 1, 0)
+
+        zero = jnp.zeros((), jnp.int32)
+        carry, steps, _ = jax.lax.while_loop(cond, body, (init_carry(state, nbrs), zero, zero))
+        return carry.state, carry.flags, steps
 
     return rollout
 

@@ -10,10 +10,10 @@ with a ``jax.sharding`` mesh, so the same call uses one CPU, several GPUs, or a
 multi-host setup (after ``jax.distributed.initialize``) without code changes.
 
 Members share one neighbour-list capacity; when any member overflows, the list
-is reallocated larger for the whole batch and the batch is re-run. All members
-take the same number of steps: members that come to rest early keep being
-stepped (cheaply, since their pressure solve is warm) until the batch ends —
-under ``vmap`` a member cannot leave the compiled loop early.
+is reallocated larger for the whole batch and the batch is re-run. By default
+every member runs to ``t_end``; with ``settle_speed`` each member stops once at
+rest (members one after another each at their own time; a lockstep group when
+its last member stops).
 
 Each device runs its own block of the batch (``shard_map``): members are
 independent, so the devices never wait for each other. Within a device, on
@@ -45,7 +45,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .params import Params
-from .rollout import default_vmap_width, make_batch_runner, make_rollout, shard_over_batch
+from .rollout import default_vmap_width, make_batch_runner, make_rollout, make_settling_rollout, shard_over_batch
 from .scenes import build_scene
 from .step import NEIGHBOR_OVERFLOW
 
@@ -118,6 +118,7 @@ def _members(grid_or_samples) -> tuple[list[str], list[dict]]:
 
 
 MEMORY_FRACTION = 0.5  # of a device's free memory that one compiled batch may use
+SETTLE_CHECK_S = 0.05  # simulated time between a settling sweep's rest checks (s)
 
 
 def available_bytes_per_device(devices) -> int | None:
@@ -161,17 +162,25 @@ def _mesh():
     return Mesh(np.asarray(jax.devices()), ("batch",))
 
 
-def batch_runner(spec, search, n_steps: int, state, nbrs, width: int):
-    """``run(params [size, ...]) -> (final, flags)`` in groups of ``width`` lockstep members (jit it)."""
+def batch_runner(spec, search, n_steps: int, state, nbrs, width: int, settle: tuple | None = None):
+    """``run(params [size, ...]) -> (final, flags)`` in groups of ``width`` lockstep members (jit it).
+
+    ``settle=(check_every, speed)``: each member stops once at rest
+    (:func:`jaxmps.rollout.make_settling_rollout`), and ``run`` returns ``(final, flags, steps)``.
+    """
 
     def make_member(axis_name):
-        rollout = make_rollout(spec, search, n_steps, axis_name=axis_name)
+        if settle is None:
+            rollout = make_rollout(spec, search, n_steps, axis_name=axis_name)
+        else:
+            rollout = make_settling_rollout(spec, search, n_steps, settle[0], settle[1], axis_name=axis_name)
         return lambda p: rollout(state, nbrs, p)
 
     return make_batch_runner(make_member, width)
 
 
-def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, mesh: Mesh):
+def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, mesh: Mesh,
+                         settle: tuple | None = None):
     """:func:`batch_runner` with the batch split over ``mesh``'s ``"batch"`` axis (jit it).
 
     Each device runs its own block of ``size / devices`` members (``shard_map``), in groups of
@@ -182,12 +191,13 @@ def sharded_batch_runner(spec, search, n_steps: int, state, nbrs, width: int, me
     collective across them; on 2 CPU host devices that made a sweep of 8 members 0.75x a
     serial loop, this 1.5-1.7x (``benchmarks/sweep_throughput.py``).
     """
-    local = batch_runner(spec, search, n_steps, state, nbrs, max(1, width // mesh.size))
+    local = batch_runner(spec, search, n_steps, state, nbrs, max(1, width // mesh.size), settle)
     return shard_over_batch(local, mesh)
 
 
 def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None, batch_size: int | None = None,
-          shard: bool = True, vmap_width: int | None | str = "auto", **scene_options) -> list[dict]:
+          shard: bool = True, vmap_width: int | None | str = "auto", settle_speed: float | None = None,
+          **scene_options) -> list[dict]:
     """Runs every member of ``grid`` (scene ``scene_name``) to ``t_end``.
 
     Args:
@@ -208,6 +218,11 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
             groups of this many (a multiple of the device count). ``None``: the whole batch at
             once; ``"auto"`` (default): :func:`default_vmap_width` (one member per device on
             CPUs, where a wide vmap is slower than a loop; the whole batch on GPUs).
+        settle_speed: with a speed (m/s), each member stops once every moving particle has been
+            slower than it at three checks in a row, ``SETTLE_CHECK_S`` apart, instead of running
+            to ``t_end``; the column ``settled_at_s`` gives when (NaN: not at rest by ``t_end``).
+            Members one after another (the CPU default) each stop at their own time; a
+            lockstep group runs until its last member stops.
         **scene_options: options of the scene (``l0``, geometry, spec settings, base parameters).
 
     Returns:
@@ -215,6 +230,9 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
     """
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} s: must be a positive finite time")
+    if settle_speed is not None and not (math.isfinite(settle_speed) and settle_speed > 0):
+        raise ValueError(f"settle_speed={settle_speed!r} m/s: give a positive speed below which a member is at "
+                         f"rest (e.g. 1e-3), or None to run every member to t_end")
     scene = build_scene(scene_name, **scene_options)
     names, members = _members(grid)
     if observables is not None:
@@ -244,6 +262,8 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
                              f"that divides the batch size ({size}); or None for the whole batch")
         width = size
     mesh = _mesh() if n_dev > 1 else None
+    dt = float(scene.params.dt)
+    settle = None if settle_speed is None else (max(1, int(round(SETTLE_CHECK_S / dt))), float(settle_speed))
 
     def put(batch):
         padded = batch + [batch[-1]] * (size - len(batch))  # pad to the batch size
@@ -252,9 +272,9 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
 
     def compile_batch(nbrs, params):
         if mesh is None:
-            runner = batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width)
+            runner = batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, settle)
         else:
-            runner = sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, mesh)
+            runner = sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, mesh, settle)
         return jax.jit(runner).lower(params).compile()
 
     extra, run, free = 8, None, available_bytes_per_device(jax.devices()[:n_dev])
@@ -274,7 +294,7 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
                     width -= n_dev
                 run = None
                 continue
-        final, flags = run(params)
+        final, flags, *steps = run(params)
         flags = np.asarray(flags)
         if np.any(flags & NEIGHBOR_OVERFLOW):
             extra += max(8, nbrs.idx.shape[1] // 4)
@@ -286,6 +306,9 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
             values = final_observables(scene, pos[i], vel[i])
             if observables is not None:
                 values = {o: values[o] for o in observables}
+            if settle is not None:
+                taken = int(np.asarray(steps[0])[i])
+                values["settled_at_s"] = taken * dt if taken < n_steps else float("nan")
             results.append(dict(member, **values, flags=int(flags[i])))
         if out_dir is not None:
             _write(out_dir, grid, results, scene, n_dev, size)

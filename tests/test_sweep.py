@@ -174,3 +174,20 @@ def test_sweep_plot_draws_a_heatmap_for_a_full_two_parameter_grid(tmp_path):
         path = plot_sweep(tmp_path, rows, ["mu", "c_w"])
         widths.append(matplotlib.image.imread(path).shape[1])
     assert widths[0] > 1.5 * widths[1]  # the grid's figure has the heatmap beside the lines
+
+
+def test_settling_members_stop_early_with_the_same_deposit():
+    """``settle_speed``: each member stops at rest; its deposit is the one a run to t_end leaves."""
+    small = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6)
+    grid = {"mu": [0.4, 0.8]}
+    early = sweep("granular-collapse", grid, t_end=1.5, shard=False, settle_speed=2e-3, **small)
+    full = sweep("granular-collapse", grid, t_end=1.5, shard=False, **small)
+    settled = [r["settled_at_s"] for r in early]
+    assert all(0.2 < t < 1.5 for t in settled), settled
+    assert settled[1] < settled[0]  # the rougher pile comes to rest sooner
+    for e, f in zip(early, full):
+        assert e["max_speed_final"] < 2e-3 and "settled_at_s" not in f
+        for key in ("runout_m", "final_height_m"):
+            assert abs(e[key] - f[key]) < 0.05 * small["l0"], (key, e[key], f[key])
+    with pytest.raises(ValueError, match="settle_speed"):
+        sweep("granular-collapse", grid, t_end=1.5, settle_speed=0.0, **small)
