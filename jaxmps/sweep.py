@@ -220,7 +220,8 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
             CPUs, where a wide vmap is slower than a loop; the whole batch on GPUs).
         settle_speed: with a speed (m/s), each member stops once every moving particle has been
             slower than it at three checks in a row, ``SETTLE_CHECK_S`` apart, instead of running
-            to ``t_end``; the column ``settled_at_s`` gives when (NaN: not at rest by ``t_end``).
+            to ``t_end``; the column ``settled_at_s`` gives when it stopped, at the third quiet check
+            (NaN: not at rest by ``t_end``).
             Members one after another (the CPU default) each stop at their own time; a
             lockstep group runs until its last member stops.
         **scene_options: options of the scene (``l0``, geometry, spec settings, base parameters).
