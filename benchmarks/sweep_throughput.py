@@ -50,8 +50,9 @@ def main():
     import jaxmps
     from jaxmps.neighbors import make_neighbor_search
     from jaxmps.rollout import make_rollout
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jax.sharding import NamedSharding, PartitionSpec
 
+    from jaxmps.rollout import batch_mesh
     from jaxmps.sweep import _batched_params, batch_runner, sharded_batch_runner
 
     scene = jaxmps.build_scene("dam-break", l0=args.l0)
@@ -65,7 +66,7 @@ def main():
     batched = jax.jit(group)
     device0 = jax.devices()[0]
     mapped = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, 1))
-    mesh = Mesh(np.asarray(jax.devices()), ("batch",))
+    mesh = batch_mesh()
     n_dev = mesh.size
     sharded = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, n_dev, mesh))
     sharded_vmaps = {}  # by batch size: each device's whole block vmapped (what a GPU runs)

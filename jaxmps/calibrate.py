@@ -49,12 +49,12 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import PartitionSpec
 
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .physics.friction import MAX_CX
-from .rollout import default_vmap_width, make_batch_runner, make_rollout, shard_over_batch
+from .rollout import batch_mesh, default_vmap_width, make_batch_runner, make_rollout, shard_over_batch
 from .scenes import Scene, build_scene
 from .step import ERROR_MESSAGES, NEIGHBOR_OVERFLOW
 
@@ -211,8 +211,7 @@ class EnsembleObjective:
 
         if n_dev > 1:
             # each device its own block of members; the parameters (and their tangents) replicated
-            mesh = Mesh(np.asarray(jax.devices()), ("batch",))
-            run_members = shard_over_batch(run_members, mesh, in_specs=(PartitionSpec(), PartitionSpec("batch")))
+            run_members = shard_over_batch(run_members, batch_mesh(), in_specs=(PartitionSpec(), PartitionSpec("batch")))
 
         def ensemble(theta):
             params = base.replace(**{name: theta[i].astype(getattr(base, name).dtype) for i, name in enumerate(fit)})

@@ -340,6 +340,11 @@ def make_batch_runner(make_member: Callable, width: int | None, axis_name: str =
     return run
 
 
+def batch_mesh() -> jax.sharding.Mesh:
+    """Every device in one mesh axis ``"batch"`` (the axis :func:`shard_over_batch` splits)."""
+    return jax.sharding.Mesh(np.asarray(jax.devices()), ("batch",))
+
+
 def shard_over_batch(f: Callable, mesh, in_specs=None, out_specs=None) -> Callable:
     """``shard_map`` of ``f`` over the mesh axis ``"batch"``: each device runs ``f`` on its own block.
 

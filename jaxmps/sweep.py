@@ -45,7 +45,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import observables as obs
 from .neighbors import make_neighbor_search
 from .params import Params
-from .rollout import default_vmap_width, make_batch_runner, make_rollout, make_settling_rollout, shard_over_batch
+from .rollout import (batch_mesh, default_vmap_width, make_batch_runner, make_rollout, make_settling_rollout,
+                      shard_over_batch)
 from .scenes import build_scene
 from .step import NEIGHBOR_OVERFLOW
 
@@ -158,10 +159,6 @@ def _batched_params(base: Params, members: list[dict]) -> Params:
     return Params(**fields)
 
 
-def _mesh():
-    return Mesh(np.asarray(jax.devices()), ("batch",))
-
-
 def batch_runner(spec, search, n_steps: int, state, nbrs, width: int, settle: tuple | None = None):
     """``run(params [size, ...]) -> (final, flags)`` in groups of ``width`` lockstep members (jit it).
 
@@ -262,7 +259,7 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
             raise ValueError(f"vmap_width={vmap_width!r}: must be a positive multiple of the device count ({n_dev}) "
                              f"that divides the batch size ({size}); or None for the whole batch")
         width = size
-    mesh = _mesh() if n_dev > 1 else None
+    mesh = batch_mesh() if n_dev > 1 else None
     dt = float(scene.params.dt)
     settle = None if settle_speed is None else (max(1, int(round(SETTLE_CHECK_S / dt))), float(settle_speed))
 
