@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("scene", help="scene name (see above)")
     run.add_argument("--l0", type=float, default=None, help="particle spacing in m (scene default: 0.005 for dam-break)")
     run.add_argument("--t-end", type=float, default=None, help="simulated end time in s (scene default)")
-    run.add_argument("--dt", type=float, default=None, help="time step in s (default: Courant 0.2 at sqrt(2 g H))")
+    run.add_argument("--dt", type=float, default=None, help="a fixed time step in s (the scene's default: Courant 0.2 "
+                     "at sqrt(2 g H)); with --adaptive-courant, the cap of the adaptive step")
     run.add_argument("--frame-dt", type=float, default=None, help="time between saved frames in s (default t_end/50)")
     run.add_argument("--out", default=None, help="output folder (default runs/SCENE)")
     run.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="set a scene option, "
@@ -100,13 +101,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--float64", action="store_true", help="run in double precision")
     run.add_argument("--resume", action="store_true", help="continue the killed or stopped run in --out from its "
                      "checkpoint (same scene and options; a larger --t-end extends it)")
-    run.add_argument("--max-dt-halvings", type=int, default=0, metavar="N",
+    run.add_argument("--max-dt-halvings", type=int, default=None, metavar="N",
                      help="re-run a chunk that breaks the Courant limit (or goes non-finite) at half the time step, "
-                     "down to dt/2^N, and lengthen it again once the flow allows (default 0: a fixed time step)")
+                     "down to dt/2^N, and lengthen it again once the flow allows (default 0 for a fixed step, "
+                     "4 for the fluid dam break's default adaptive step)")
     run.add_argument("--adaptive-courant", type=float, default=None, metavar="C",
                      help="choose every time step from the speed so that max|u| dt / l0 = C (e.g. 0.3), never above the "
                      "scene's dt (give a larger --dt as the cap) nor below dt/16 (dt/2^N with a larger --max-dt-halvings, "
-                     "which also re-runs a chunk that breaks the limit; default: the fixed dt)")
+                     "which also re-runs a chunk that breaks the limit). Default: the fluid dam break steps at "
+                     "C = 0.3 under a cap at Courant 0.3 of sqrt(2 g H) unless --dt or --fixed-step is given; every "
+                     "other scene at its fixed dt")
+    run.add_argument("--fixed-step", action="store_true",
+                     help="step at the scene's fixed dt (Courant 0.2 at sqrt(2 g H)) also where the default is adaptive")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-pictures", action="store_true", help="skip the PNG snapshots")
 
@@ -173,6 +179,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def run_stepping(scene, args):
+    """How ``jaxmps run`` steps ``scene`` → ``(scene, adaptive_courant, max_dt_halvings)``.
+
+    The fluid dam break (:func:`jaxmps.scenes.prefers_adaptive_step`) steps adaptively under the
+    Courant-0.3 cap unless ``--dt``, ``--adaptive-courant`` or ``--fixed-step`` says otherwise; every
+    other scene at its fixed ``dt``. ``--max-dt-halvings`` applies to either.
+    """
+    from .scenes import adaptive_stepping, prefers_adaptive_step
+
+    adaptive, halvings = args.adaptive_courant, args.max_dt_halvings
+    if adaptive is None and args.dt is None and not args.fixed_step and prefers_adaptive_step(scene):
+        scene, stepping = adaptive_stepping(scene)
+        adaptive = stepping["adaptive_courant"]
+        halvings = stepping["max_dt_halvings"] if halvings is None else halvings
+    return scene, adaptive, 0 if halvings is None else halvings
+
+
 def _cmd_run(args) -> int:
     import jax
 
@@ -190,12 +213,18 @@ def _cmd_run(args) -> int:
         if value is not None:
             options[name] = value
     scene = build_scene(args.scene, dtype=jnp.float64 if args.float64 else jnp.float32, **options)
+    if args.fixed_step and args.adaptive_courant is not None:
+        print("jaxmps: error: --fixed-step and --adaptive-courant exclude each other; give one", file=sys.stderr)
+        return 2
+    scene, adaptive, halvings = run_stepping(scene, args)
     out = args.out or f"runs/{args.scene}"
-    print(f"jaxmps: {scene.name}, {scene.state.n_particles} particles, dt = {float(scene.params.dt):.3g} s -> {out}")
+    step_text = (f"adaptive step at Courant {adaptive:g}, at most {float(scene.params.dt):.3g} s" if adaptive
+                 else f"dt = {float(scene.params.dt):.3g} s")
+    print(f"jaxmps: {scene.name}, {scene.state.n_particles} particles, {step_text} -> {out}")
     try:
         summary = run_and_record(scene, out, args.t_end, args.frame_dt, progress=not args.no_progress,
                                  pictures=not args.no_pictures, resume=args.resume,
-                                 max_dt_halvings=args.max_dt_halvings, adaptive_courant=args.adaptive_courant)
+                                 max_dt_halvings=halvings, adaptive_courant=adaptive)
     except FileNotFoundError as e:
         print(f"jaxmps: error: {e}", file=sys.stderr)
         return 2

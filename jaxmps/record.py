@@ -117,7 +117,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
     out.mkdir(parents=True, exist_ok=True)
     t_end = float(scene.info.get("default_t_end", 1.0) if t_end is None else t_end)
     frame_dt = t_end / 50 if frame_dt is None else frame_dt
-    print_ = checkpoint.fingerprint(scene, frame_dt=frame_dt, dtype=str(scene.state.position.dtype))
+    print_ = checkpoint.fingerprint(scene, frame_dt=frame_dt, dtype=str(scene.state.position.dtype),
+                                    max_dt_halvings=max_dt_halvings, adaptive_courant=adaptive_courant)
     ckpt_path = out / checkpoint.CHECKPOINT_NAME
     start_carry, start_frame = None, 0
     if resume:

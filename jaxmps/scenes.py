@@ -313,6 +313,53 @@ def _scene_fn(name):
     return SCENES[name]
 
 
+ADAPTIVE_COURANT = 0.3
+"""Courant number of ``jaxmps run``'s adaptive step, and of its cap at the scene's speed scale."""
+ADAPTIVE_MAX_DT_HALVINGS = 4
+"""Halvings allowed to ``jaxmps run``'s adaptive step (a chunk that breaks the limit re-runs at half the cap)."""
+ADAPTIVE_SCENES = frozenset({"dam-break"})
+"""Scenes that ``jaxmps run`` steps adaptively when they hold no solids (see :func:`prefers_adaptive_step`)."""
+
+
+def prefers_adaptive_step(scene: Scene) -> bool:
+    """Whether ``jaxmps run`` steps ``scene`` adaptively by default.
+
+    True for the fluid dam break: there the adaptive step (Courant 0.3 every step, under a cap at
+    Courant 0.3 of the free-fall speed) is both faster and closer to Koshizuka & Oka's front than the
+    fixed Courant-0.2 step (``benchmarks/results/accuracy_cost_ladders.md``, ``peers_repeats.md``).
+    False for scenes with solids and for still water, whose tables were all measured at the fixed step
+    (in still water there is no flow for the step to follow; one 6 s run at the Courant-0.3 cap gave
+    a max spurious speed of 5.6 % of sqrt(gH) against 3.9 % at the fixed step).
+    """
+    return scene.name in ADAPTIVE_SCENES and not scene.spec.has_solid
+
+
+def adaptive_stepping(scene: Scene, courant: float = ADAPTIVE_COURANT,
+                      max_dt_halvings: int = ADAPTIVE_MAX_DT_HALVINGS, dt_cap: float | None = None
+                      ) -> tuple[Scene, dict]:
+    """``scene`` with its time step raised to the adaptive step's cap, and the driver settings for it.
+
+    The cap is ``courant · l0 / u`` at the scene's speed scale ``u`` (the free-fall speed
+    ``sqrt(2 g H)`` of a dam break; :func:`default_dt`, so also within the viscous limit), or
+    ``dt_cap``. The traced ``dt`` of a differentiated or vmapped rollout is untouched: this is for
+    the host driver only, which chooses every step below the cap from the state.
+
+    Returns:
+        ``(scene, settings)``: pass ``settings`` (``adaptive_courant``, ``max_dt_halvings``) to
+        :func:`jaxmps.rollout.simulate` or :func:`jaxmps.record.run_and_record`.
+    """
+    from .validation import validate_scene
+
+    if dt_cap is None:
+        nu = float(np.max(np.asarray(scene.params.nu))) if scene.spec.viscosity else 0.0
+        dt_cap = default_dt(scene.spec.l0, scene.info["speed_scale"], nu, courant=courant)
+    import jax.numpy as jnp
+
+    capped = dataclasses.replace(scene, params=scene.params.replace(dt=jnp.asarray(dt_cap, scene.params.dt.dtype)))
+    validate_scene(capped)
+    return capped, dict(adaptive_courant=courant, max_dt_halvings=max_dt_halvings)
+
+
 def build_scene(name: str, dtype=None, **options) -> Scene:
     """Builds scene ``name`` with ``options`` routed to the scene, the parameters or the spec.
 

@@ -67,3 +67,61 @@ def test_parse_value_types():
     assert parse_value("solid", "fluid") == "solid"
     with pytest.raises(ValueError):
         parse_value("maybe", True)
+
+
+@pytest.mark.parametrize("extra, adaptive, halvings, courant_of_dt", [
+    ([], 0.3, 4, 0.3),                                        # the fluid dam break's default: adaptive under the C0.3 cap
+    (["--max-dt-halvings", "2"], 0.3, 2, 0.3),
+    (["--fixed-step"], None, 0, 0.2),                         # the scene's own fixed step
+    (["--dt", "1e-3"], None, 0, None),                        # an explicit dt is a fixed step
+    (["--dt", "1e-3", "--adaptive-courant", "0.25"], 0.25, 0, None),  # ... or the cap of an asked-for adaptive step
+    (["--set", "material=solid"], None, 0, 0.2),              # solids: fixed, as every granular table was measured
+])
+def test_run_chooses_the_adaptive_step_only_for_the_fluid_dam_break(extra, adaptive, halvings, courant_of_dt):
+    from jaxmps.cli import build_parser, run_stepping
+    from jaxmps.scenes import build_scene
+
+    args = build_parser().parse_args(["run", "dam-break", "--l0", "0.02", *extra])
+    options = {"l0": 0.02} | ({"dt": args.dt} if args.dt else {})
+    for item in args.set:
+        options[item.split("=")[0]] = item.split("=")[1]
+    scene = build_scene("dam-break", **options)
+    stepped, got_adaptive, got_halvings = run_stepping(scene, args)
+    assert (got_adaptive, got_halvings) == (adaptive, halvings)
+    dt, speed = float(stepped.params.dt), stepped.info["speed_scale"]
+    if courant_of_dt is None:
+        assert dt == pytest.approx(args.dt)
+    else:
+        assert speed * dt / 0.02 == pytest.approx(courant_of_dt, rel=0.01)
+    assert stepped.params.nu == scene.params.nu and stepped.state is scene.state
+
+
+def test_hydrostatic_keeps_its_fixed_step():
+    from jaxmps.cli import build_parser, run_stepping
+    from jaxmps.scenes import build_scene
+
+    scene = build_scene("hydrostatic", l0=0.02)
+    stepped, adaptive, halvings = run_stepping(scene, build_parser().parse_args(["run", "hydrostatic"]))
+    assert stepped is scene and adaptive is None and halvings == 0
+
+
+def test_fixed_step_and_adaptive_courant_together_is_an_error(tmp_path, capsys):
+    rc = main(["run", "dam-break", "--l0", "0.02", "--out", str(tmp_path), "--fixed-step", "--adaptive-courant", "0.3"])
+    assert rc == 2 and "--fixed-step" in capsys.readouterr().err
+
+
+def test_default_dam_break_run_records_its_adaptive_step(tmp_path):
+    out = tmp_path / "run"
+    rc = main(["run", "dam-break", "--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set",
+               "tank_width=0.3", "--set", "tank_height=0.3", "--t-end", "0.2", "--frame-dt", "0.02", "--out", str(out),
+               "--no-progress", "--no-pictures"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["adaptive_courant"] == 0.3 and summary["max_dt_halvings"] == 4
+    assert summary["dt"] == pytest.approx(0.3 * 0.02 / summary["info"]["speed_scale"], rel=0.01)
+    with h5py.File(out / "trajectory.h5", "r") as f:
+        frame_dt = f["diagnostics/dt"][:]
+    # the column starts at rest, stepping at the cap; the accelerating front shortens the step below it
+    assert frame_dt[0] == pytest.approx(summary["dt"], rel=1e-5)
+    assert frame_dt.min() < 0.8 * summary["dt"]
+    assert summary["diagnostics"]["courant_max"] <= 0.3 * 1.05
