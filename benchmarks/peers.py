@@ -490,11 +490,14 @@ def main():
         "evolution, quintic spline (h = dx, cutoff 3h), 3 wall layers, Tait EoS c0 = 10 sqrt(2gH), CFL 0.25 time "
         "step, artificial viscosity alpha scaled to 0.1 at this c0 (its code hard-codes c = 10), dynamic viscosity "
         "1e-3 Pa s; the loop is jax_sph.simulate's (one jitted step per Python iteration).",
-        "jaxmps: the `dam-break` scene at its defaults (dt from Courant 0.2 at sqrt(2 g H)); jaxmps-c0.3-halvings: "
+        "jaxmps: the `dam-break` scene's fixed step (dt from Courant 0.2 at sqrt(2 g H); `jaxmps run --fixed-step`, "
+        "and the step of every differentiated or vmapped rollout; `jaxmps run`'s default before 2026-12-21); "
+        "jaxmps-c0.3-halvings: "
         "dt from Courant 0.3, with `max_dt_halvings=4` (a chunk that breaks the Courant limit, at the far wall, is "
         "re-run at half the step, which lengthens again once the flow allows; its dt column is the largest step); "
         "jaxmps-adaptive: the same cap and halvings with `adaptive_courant=0.3` (every step chosen from the "
-        "speed so that max|u| dt / l0 = 0.3, at most the cap).",
+        "speed so that max|u| dt / l0 = 0.3, at most the cap): what `jaxmps run dam-break` does by default "
+        "since 2026-12-21.",
         "MPS-Basic rows are the figures recorded in shared/reference/peers.md (C++, BiCGSTAB, OpenMP threads), "
         "not re-run; their front errors come from its recorded Z(T) points.",
         *(f"Plan: {n}" for n in plan_notes),

@@ -67,7 +67,8 @@ def main():
     notes = (f"Dam break at l0 = {args.l0} m, {args.cores} core(s), t_end = {args.t_end} s; {args.repeats} rounds, "
              "each code once a round, in the order listed. Wall time per simulated second as peers.py times it "
              "(jaxmps after its compiling chunk, PySPH its solve()). jaxmps-adaptive: adaptive_courant 0.3 under "
-             "the Courant-0.3 cap, max_dt_halvings 4. "
+             "the Courant-0.3 cap, max_dt_halvings 4, what `jaxmps run dam-break` does by default; jaxmps: the "
+             "scene's fixed Courant-0.2 step (`--fixed-step`, and the step of every differentiated rollout). "
              + (f"Fastest PySPH scheme by median: {fastest}." if fastest else "No PySPH run finished."))
     common.write(args.name, dict(l0=args.l0, cores=args.cores, t_end=args.t_end, repeats=args.repeats,
                                        fastest_pysph=fastest, codes=summary),
