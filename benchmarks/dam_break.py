@@ -1,8 +1,10 @@
 """Dam break at the paper's resolution: surge front against Koshizuka & Oka, cost per simulated second.
 
-    python benchmarks/dam_break.py [--l0 0.005] [--t-end 0.26] [--float64] [--courant 0.2] [--max-dt-halvings 0]
+    python benchmarks/dam_break.py [--l0 0.005] [--t-end 0.26] [--float64] [--stepping both|adaptive|fixed]
+        [--courant 0.2] [--max-dt-halvings 0]
 
-Writes results/dam_break.json and .md (+ dam_break_front.png).
+Writes results/dam_break.json and .md (+ dam_break_front.png, of the first run: the adaptive step that
+``jaxmps run dam-break`` takes by default, unless ``--stepping fixed``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import common  # noqa: E402
 def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0, courant: float | None = None,
         adaptive_courant: float | None = None, **options):
     """One dam break; ``courant`` sets dt as a Courant number at the scene's speed scale sqrt(2 g H)
-    (with ``adaptive_courant``, the cap of the adaptive step)."""
+    (with ``adaptive_courant``, the cap of the adaptive step; without ``courant`` the cap is
+    :func:`jaxmps.scenes.adaptive_stepping`'s, as ``jaxmps run`` sets it)."""
     import jax
 
     if float64:
@@ -34,6 +37,10 @@ def run(l0: float, t_end: float, float64: bool = False, max_dt_halvings: int = 0
     if courant is not None:  # (1 - 1e-6): Courant 0.4 sits on the input limit
         options["dt"] = courant * l0 / jaxmps.build_scene("dam-break", l0=l0).info["speed_scale"] * (1 - 1e-6)
     scene = jaxmps.build_scene("dam-break", l0=l0, dtype=jnp.float64 if float64 else jnp.float32, **options)
+    if adaptive_courant is not None and courant is None and "dt" not in options:
+        from jaxmps.scenes import adaptive_stepping
+
+        scene, _ = adaptive_stepping(scene, courant=adaptive_courant)  # the cap as `jaxmps run` sets it
     try:
         result = simulate(scene, t_end=t_end, frame_dt=0.0025, progress=False, max_dt_halvings=max_dt_halvings,
                           adaptive_courant=adaptive_courant)
@@ -69,29 +76,48 @@ def main():
     ap.add_argument("--t-end", type=float, default=0.26)
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--courant", type=float, default=None,
-                    help="time step as a Courant number at sqrt(2 g H) (default: the scene's, 0.2)")
-    ap.add_argument("--max-dt-halvings", type=int, default=0, help="see jaxmps.simulate (default 0: fixed dt)")
+                    help="time step as a Courant number at sqrt(2 g H) (default: the scene's, 0.2), for the fixed "
+                         "step only")
+    ap.add_argument("--max-dt-halvings", type=int, default=0, help="of the fixed step; see jaxmps.simulate "
+                    "(default 0: fixed dt)")
+    ap.add_argument("--stepping", default="both", choices=["both", "adaptive", "fixed"],
+                    help="adaptive: as `jaxmps run dam-break` steps it by default (Courant 0.3 under the Courant-0.3 "
+                         "cap, 4 halvings); fixed: the scene's dt (or --courant); both (default): one row each")
     ap.add_argument("--name", default="dam_break", help="results file stem")
     args = ap.parse_args()
-    r = run(args.l0, args.t_end, args.float64, max_dt_halvings=args.max_dt_halvings, courant=args.courant)
-    ko = r["front"]["vs_koshizuka_oka_mps"]
-    rows = [[r["l0"], r["particles"], r["dt"], r["ms_per_step"], r["wall_per_simulated_second"],
-             r["compile_s"], r["cg_iterations_mean"], ko["mean_abs"],
-             r["front"]["vs_martin_moyce"]["rms_relative"], r["front"]["vs_koshizuka_oka_experiment"]["rms_relative"]]]
-    notes = ("Front Z = x/L (L = 0.15 m) against T = t sqrt(2g/L); mean |dZ| against Koshizuka & Oka's MPS curve over "
-             "T in [0.4, 2.9]; RMS relative error against the experiments over T in [0.4, 3.0]. "
-             + (f"Time step halvings (max {r['max_dt_halvings']}): {r['dt_halvings']}, smallest dt {r['dt_min']:.4g} s. "
-                if r["max_dt_halvings"] else "")
-             + (f"Run error: {r['error']}" if r["error"] else ""))
-    common.write(args.name, r, ["l0 (m)", "particles", "dt (s)", "ms/step", "wall s per sim s", "compiling chunks (s)",
-                                  "CG it/step", "mean abs dZ vs K&O MPS", "RMS rel vs Martin-Moyce",
-                                  "RMS rel vs K&O exp"], rows, notes)
+    from jaxmps.scenes import ADAPTIVE_COURANT, ADAPTIVE_MAX_DT_HALVINGS
+
+    runs = []
+    if args.stepping in ("both", "adaptive"):
+        runs.append(("adaptive (`jaxmps run` default)",
+                     run(args.l0, args.t_end, args.float64, max_dt_halvings=ADAPTIVE_MAX_DT_HALVINGS,
+                         adaptive_courant=ADAPTIVE_COURANT)))
+    if args.stepping in ("both", "fixed"):
+        runs.append(("fixed" + (f" C{args.courant:g}" if args.courant else " C0.2"),
+                     run(args.l0, args.t_end, args.float64, max_dt_halvings=args.max_dt_halvings,
+                         courant=args.courant)))
+    rows, notes = [], ("Front Z = x/L (L = 0.15 m) against T = t sqrt(2g/L); mean |dZ| against Koshizuka & Oka's MPS "
+                       "curve over T in [0.4, 2.9]; RMS relative error against the experiments over T in [0.4, 3.0]. "
+                       "dt: the fixed step, or the adaptive step's cap (its smallest step in the notes). ")
+    for label, r in runs:
+        ko = r["front"]["vs_koshizuka_oka_mps"]
+        rows.append([label, r["l0"], r["particles"], r["dt"], r["steps"], r["ms_per_step"],
+                     r["wall_per_simulated_second"], r["compile_s"], r["cg_iterations_mean"], ko["mean_abs"],
+                     r["front"]["vs_martin_moyce"]["rms_relative"],
+                     r["front"]["vs_koshizuka_oka_experiment"]["rms_relative"]])
+        notes += (f"{label}: " + (f"{r['dt_halvings']} halvings (max {r['max_dt_halvings']}), " if r["max_dt_halvings"]
+                                  else "") + f"smallest dt {r['dt_min']:.4g} s"
+                  + (f"; run error: {r['error']}" if r["error"] else "") + ". ")
+    common.write(args.name, dict(runs=[dict(r, stepping=label) for label, r in runs]),
+                 ["stepping", "l0 (m)", "particles", "dt (s)", "steps", "ms/step", "wall s per sim s",
+                  "compiling chunks (s)", "CG it/step", "mean abs dZ vs K&O MPS", "RMS rel vs Martin-Moyce",
+                  "RMS rel vs K&O exp"], rows, notes.strip())
     import matplotlib
 
     matplotlib.use("Agg")
     from jaxmps.record import front_figure
 
-    front_figure(common.RESULTS / f"{args.name}_front.png", r["front"])
+    front_figure(common.RESULTS / f"{args.name}_front.png", runs[0][1]["front"])
 
 
 if __name__ == "__main__":

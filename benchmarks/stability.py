@@ -14,7 +14,8 @@
 4. A settled granular pile held for 10 s: a pre-formed 20 deg heap at mu = 0.8 (which holds it), its
    creep speed over the last 5 s and the largest displacement, for the default and the pairwise solve.
 5. High impact: the dam break hitting the far wall, continued to 3 s: the largest pressure and the
-   particles that leave the tank.
+   particles that leave the tank, stepped as ``jaxmps run dam-break`` steps it (adaptively, Courant
+   0.3 under the Courant-0.3 cap); the fixed Courant-0.2 step's run is a figure row.
 
 Writes results/stability.json and .md (results/quick/ via run_all.py --quick).
 """
@@ -34,11 +35,11 @@ import common  # noqa: E402
 import still_water  # noqa: E402
 
 
-def _run(scene, t_end, frame_dt, progress=True):
+def _run(scene, t_end, frame_dt, progress=True, **stepping):
     from jaxmps.rollout import SimulationError, simulate
 
     try:
-        return simulate(scene, t_end=t_end, frame_dt=frame_dt, progress=progress), None
+        return simulate(scene, t_end=t_end, frame_dt=frame_dt, progress=progress, **stepping), None
     except SimulationError as e:
         return e.result, str(e).splitlines()[0]
 
@@ -101,12 +102,17 @@ def pile(l0, hold, solve):
                 displacement_max_over_l0=float(moved.max() / l0), moved_over_half_l0=float(np.mean(moved > 0.5 * l0)))
 
 
-def impact(l0, t_end):
+def impact(l0, t_end, adaptive=True):
+    """The dam break to ``t_end``: as ``jaxmps run dam-break`` steps it (``adaptive``), or at the fixed step."""
     import jaxmps
+    from jaxmps.scenes import adaptive_stepping
 
     scene = jaxmps.build_scene("dam-break", l0=l0)
+    stepping = {}
+    if adaptive:
+        scene, stepping = adaptive_stepping(scene)
     kind = np.asarray(scene.state.kind)
-    result, error = _run(scene, t_end, frame_dt=0.01)
+    result, error = _run(scene, t_end, frame_dt=0.01, **stepping)
     fluid = kind == jaxmps.FLUID
     width, height = scene.info["tank_size"]
     pos = result.frames["position"][:, fluid]
@@ -126,7 +132,9 @@ def impact(l0, t_end):
                 escaped_through_walls_final=escaped_final, above_wall_tops_final=above,
                 left_over_wall_tops_final=over_the_top,
                 left_domain_final=int(result.diagnostics["n_escaped"][-1]) if len(result.times) else 0,
-                frames_finite=bool(np.isfinite(pos).all()), wall_s=result.wall_time)
+                frames_finite=bool(np.isfinite(pos).all()), wall_s=result.wall_time, stepping=stepping,
+                steps=result.n_steps, dt_halvings=result.dt_halvings,
+                courant_max=float(np.max(result.diagnostics["courant_max"])) if len(result.times) else None)
 
 
 def main():
@@ -202,9 +210,14 @@ def main():
     if 5 in only:
         print("[5] high impact", flush=True)
         im = impact(l0_fluid, 1.0 if q else 3.0)
-        results["impact"] = im
-        rows.append([f"5 dam break to {im['t_end']:g} s: runs, frames finite", im["error"] or "ok", "no error",
+        fixed = impact(l0_fluid, 1.0 if q else 3.0, adaptive=False)
+        results["impact"], results["impact_fixed_step"] = im, fixed
+        rows.append([f"5 dam break to {im['t_end']:g} s as `jaxmps run` steps it (adaptive C0.3): runs, frames finite",
+                     im["error"] or f"ok ({im['steps']} steps, max Courant {im['courant_max']:.2f})", "no error",
                      im["error"] is None and im["frames_finite"]])
+        rows.append([f"5 dam break to {fixed['t_end']:g} s at the fixed Courant-0.2 step: runs, frames finite",
+                     fixed["error"] or f"ok ({fixed['steps']} steps, max Courant {fixed['courant_max']:.2f})",
+                     "(figure)", ""])
         rows.append(["5 max fluid pressure / rho g H (column)", im["max_pressure_over_rho_g_H"], "finite (figure)",
                      math.isfinite(im["max_pressure_over_rho_g_H"])])
         rows.append(["5 particles through a wall (final frame)", im["escaped_through_walls_final"], "0",
