@@ -13,6 +13,7 @@ import inspect
 import math
 from typing import Any, Callable
 
+import jax.numpy as jnp
 import numpy as np
 
 from . import geometry
@@ -341,8 +342,10 @@ def adaptive_stepping(scene: Scene, courant: float = ADAPTIVE_COURANT,
 
     The cap is ``courant · l0 / u`` at the scene's speed scale ``u`` (the free-fall speed
     ``sqrt(2 g H)`` of a dam break; :func:`default_dt`, so also within the viscous limit), or
-    ``dt_cap``. The traced ``dt`` of a differentiated or vmapped rollout is untouched: this is for
-    the host driver only, which chooses every step below the cap from the state.
+    ``dt_cap``. The returned scene is for the host driver, which chooses every step below the cap
+    from the state: its ``params.dt`` is the cap, not a step to run at fixed (the fixed step at
+    Courant 0.3 trips the Courant guard at the dam break's far-wall impact). Differentiate, sweep
+    or calibrate the scene as built, at its own ``dt``.
 
     Returns:
         ``(scene, settings)``: pass ``settings`` (``adaptive_courant``, ``max_dt_halvings``) to
@@ -353,8 +356,6 @@ def adaptive_stepping(scene: Scene, courant: float = ADAPTIVE_COURANT,
     if dt_cap is None:
         nu = float(np.max(np.asarray(scene.params.nu))) if scene.spec.viscosity else 0.0
         dt_cap = default_dt(scene.spec.l0, scene.info["speed_scale"], nu, courant=courant)
-    import jax.numpy as jnp
-
     capped = dataclasses.replace(scene, params=scene.params.replace(dt=jnp.asarray(dt_cap, scene.params.dt.dtype)))
     validate_scene(capped)
     return capped, dict(adaptive_courant=courant, max_dt_halvings=max_dt_halvings)

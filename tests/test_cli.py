@@ -125,3 +125,17 @@ def test_default_dam_break_run_records_its_adaptive_step(tmp_path):
     assert frame_dt[0] == pytest.approx(summary["dt"], rel=1e-5)
     assert frame_dt.min() < 0.8 * summary["dt"]
     assert summary["diagnostics"]["courant_max"] <= 0.3 * 1.05
+
+
+def test_adaptive_stepping_raises_the_cap_and_leaves_the_scene_as_built():
+    from jaxmps.scenes import adaptive_stepping, build_scene
+
+    scene = build_scene("dam-break", l0=0.02)
+    capped, settings = adaptive_stepping(scene)
+    assert settings == dict(adaptive_courant=0.3, max_dt_halvings=4)
+    assert float(capped.params.dt) == pytest.approx(0.3 * 0.02 / scene.info["speed_scale"], rel=2e-3)
+    assert float(scene.params.dt) == pytest.approx(0.2 * 0.02 / scene.info["speed_scale"], rel=2e-3)
+    assert capped.params.dt.dtype == scene.params.dt.dtype
+    assert float(adaptive_stepping(scene, dt_cap=1e-3)[0].params.dt) == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="Courant number"):  # a cap past the input check's Courant 0.4
+        adaptive_stepping(scene, dt_cap=0.01)
