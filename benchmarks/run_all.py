@@ -36,7 +36,7 @@ QUICK = [
 ]
 FULL = [
     ("dam_break.py", []), ("scaling.py", []), ("still_water.py", ["--t-end", "20"]), ("sweep_throughput.py", []),
-    ("host_devices.py", []),
+    ("host_devices.py", []), ("vmap_overhead.py", []),
     ("scene_skipping.py", []), ("stacking_cost.py", []), ("slope_stability.py", []), ("repose_angle.py", []),
     ("gradient_cost.py", []), ("calibration_baseline.py", []), ("ensemble_size.py", []),
     ("accuracy_cost.py", []), ("stability.py", []), ("roofline.py", []), ("step_profile.py", []),
