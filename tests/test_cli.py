@@ -4,7 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxmps.cli import main, parse_value
+from jaxmps.cli import main, parse_sets, parse_value
 from jaxmps.io import validate_xdmf
 
 
@@ -82,9 +82,7 @@ def test_run_chooses_the_adaptive_step_only_for_the_fluid_dam_break(extra, adapt
     from jaxmps.scenes import build_scene
 
     args = build_parser().parse_args(["run", "dam-break", "--l0", "0.02", *extra])
-    options = {"l0": 0.02} | ({"dt": args.dt} if args.dt else {})
-    for item in args.set:
-        options[item.split("=")[0]] = item.split("=")[1]
+    options = parse_sets("dam-break", args.set) | {"l0": 0.02} | ({"dt": args.dt} if args.dt else {})
     scene = build_scene("dam-break", **options)
     stepped, got_adaptive, got_halvings = run_stepping(scene, args)
     assert (got_adaptive, got_halvings) == (adaptive, halvings)
