@@ -31,11 +31,15 @@ CONFIGS = {
     "default": {},
     "pairwise-hard-core": HARD_CORE,
     "pairwise-hard-core-300-sweeps": dict(HARD_CORE, friction_sweeps=300),
+    # the stacking weight as the load on one column's horizontal plane: a one-column strip, counted whole
+    "pairwise-hard-core-column-load": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5),
 }
 
 
-def run(name, options, l0=0.01, mu=0.4, settle_limit=4.0, hold=1.0):
+def run(name, options, l0=0.01, mu=0.4, settle_limit=4.0, hold=1.0, start=None):
     scene = jaxmps.build_scene("repose", l0=l0, width=0.12, height=0.12, floor_length=0.8, mu=mu, **options)
+    if start is not None:
+        scene = dataclasses.replace(scene, state=scene.state.replace(position=start))
     solid = np.asarray(scene.state.kind) == jaxmps.SOLID
     t0 = time.perf_counter()
     settling = simulate(scene, t_end=settle_limit, frame_dt=0.05, progress=False,
@@ -52,7 +56,7 @@ def run(name, options, l0=0.01, mu=0.4, settle_limit=4.0, hold=1.0):
         x = position[f]
         for i in np.argsort(speed[f])[-5:]:
             above.append(int(np.sum((np.abs(x[:, 0] - x[i, 0]) < l0) & (x[:, 1] > x[i, 1]))))
-    row = dict(config=name, options=options, settled=bool(settling.stopped_early),
+    row = dict(config=name, options=options, start="lattice" if start is None else "perturbed", settled=bool(settling.stopped_early),
                settle_or_limit_s=float(settling.times[-1]), hold_max_mm_s=float(speed.max() * 1e3),
                hold_p95_worst_frame_mm_s=float(np.percentile(speed, 95, axis=1).max() * 1e3),
                hold_median_mm_s=float(np.median(speed) * 1e3),
@@ -69,20 +73,32 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--configs", default="pairwise-hard-core,pairwise-hard-core-300-sweeps",
                         help=f"comma-separated, from {sorted(CONFIGS)}")
+    parser.add_argument("--perturbed", type=int, default=0,
+                        help="run N starts perturbed by up to 0.05 l0 (seed 5) instead of the lattice start")
     parser.add_argument("--name", default="heap_creep")
     args = parser.parse_args()
-    rows = [run(c, CONFIGS[c]) for c in args.configs.split(",")]
-    header = ["config", "settled (s)", "hold max (mm/s)", "p95, worst frame (mm/s)", "median (mm/s)",
+    rows = []
+    for c in args.configs.split(","):
+        if args.perturbed:
+            from jaxmps.calibrate import perturbed_positions
+
+            base = jaxmps.build_scene("repose", l0=0.01, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
+                                      **CONFIGS[c])
+            rows += [run(c, CONFIGS[c], start=x) for x in perturbed_positions(base, args.perturbed, 0.05, seed=5)]
+        else:
+            rows.append(run(c, CONFIGS[c]))
+    header = ["config", "start", "settled (s)", "hold max (mm/s)", "p95, worst frame (mm/s)", "median (mm/s)",
               "max displacement in 1 s (mm)", "fastest 5/frame: grains above (median)",
               "fastest 5/frame in the top 2 layers", "angle (°)", "wall (s)"]
-    table = [[r["config"], f"{r['settle_or_limit_s']:.2f}" if r["settled"] else f"not by {r['settle_or_limit_s']:.1f}",
+    table = [[r["config"], r["start"], f"{r['settle_or_limit_s']:.2f}" if r["settled"] else f"not by {r['settle_or_limit_s']:.1f}",
               r["hold_max_mm_s"], r["hold_p95_worst_frame_mm_s"], r["hold_median_mm_s"],
               r["hold_max_displacement_mm"], r["fastest_grains_above_median"],
               f"{100 * r['fastest_in_surface_layers']:.0f} %", r["angle_deg"], r["wall_s"]] for r in rows]
-    notes = ("Repose heap, l0 = 1 cm, 0.12 x 0.12 m column, mu = 0.4, lattice start, run until settled "
+    notes = ("Repose heap, l0 = 1 cm, 0.12 x 0.12 m column, mu = 0.4, lattice or perturbed start (column start), run until settled "
              "(max speed < 1 mm/s for 0.1 s) or 4 s, then held 1 s (frames every 0.05 s). "
              "'pairwise-hard-core': friction_stage=pairwise, hard_core_ratio=0.9, gradient_correction=False "
-             "(30 friction sweeps, the default count).")
+             "(30 friction sweeps, the default count); '-column-load': c_w=1, c_x=0.5 (the strip one column wide, its load "
+             "counted whole), 60 sweeps. 'perturbed': moving particles displaced by up to 0.05 l0 (seed 5).")
     write(args.name, dict(rows=rows), header, table, notes)
 
 
