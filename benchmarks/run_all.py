@@ -45,6 +45,10 @@ FULL = [
     # the grains' hard core with pairwise friction and no gradient correction (docs/model.md)
     ("repose_angle.py", ["--quick", "--stage", "pairwise", *HARD_CORE, "--name", "repose_angle_quick_pairwise_hard_core"]),
     ("slope_stability.py", ["--stages", "pairwise", *HARD_CORE, "--name", "slope_stability_hard_core"]),
+    # where a held heap still moves, and the column-load stacking weight over three perturbed starts
+    ("heap_creep.py", ["--configs", "default,pairwise-hard-core,pairwise-hard-core-300-sweeps"]),
+    ("heap_creep.py", ["--configs", "pairwise-hard-core-column-load", "--perturbed", "3",
+                       "--name", "heap_creep_column_load"]),
 ]
 
 
