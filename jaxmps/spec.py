@@ -160,6 +160,10 @@ class SolverSpec:
             is moved out by part of the overlap. 0 (default) leaves it out of the trace; fluids
             never take part. Without it solid particles close up to 0.6-0.7 l0 in vertical chains
             with gaps between them; 0.9 keeps the packing isotropic (``docs/model.md``).
+        hard_core_sweeps: 1 (default): each hard-core contact removes its approach on its own, in
+            one sweep; more: the contacts' approach is removed together by that many projected
+            Jacobi sweeps (a grain resting on two wall particles otherwise leaves the step moving
+            away from them, :func:`jaxmps.physics.collision.hard_core`).
         viscosity: trace the viscous term (fluid scenes with ν > 0).
         friction: ``"none"``, ``"stacking"`` (the paper's stacking-weight normal force)
             or ``"pressure"`` (Coulomb friction with the solved pressure).
@@ -236,6 +240,7 @@ class SolverSpec:
     collision_ratio: float = 0.7
     restitution: float = 0.2
     hard_core_ratio: float = 0.0
+    hard_core_sweeps: int = 1
     viscosity: bool = True
     friction: str = "none"
     friction_stage: str = "implicit"
@@ -324,6 +329,8 @@ class SolverSpec:
         if not 0.0 <= self.hard_core_ratio < 1.0:
             fail("hard_core_ratio", self.hard_core_ratio, "must lie in [0, 1) (0 disables the hard core; 0.9 is "
                  "measured in docs/model.md)")
+        if self.hard_core_sweeps < 1:
+            fail("hard_core_sweeps", self.hard_core_sweeps, "need at least one sweep (1 is the default)")
         if self.neighbor_skin < 0:
             fail("neighbor_skin", self.neighbor_skin, "must be >= 0 (in units of l0)")
         if self.n_dummy < 0:

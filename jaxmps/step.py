@@ -351,7 +351,7 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 # at the end-of-step positions (the list built at r* covers them: they moved less than the skin)
                 end_geometry = pair_geometry(jnp.concatenate([position, state.position[rows:]]), nbrs.idx, far, rows)
                 dr, du = hard_core(_pad_rows(velocity, n), kind_all == SOLID, (kind_all == WALL) | (kind_all == DUMMY),
-                                   end_geometry, spec.hard_core_ratio * l0)
+                                   end_geometry, spec.hard_core_ratio * l0, spec.hard_core_sweeps)
                 position, velocity = position + dr, velocity + du
 
         # 6. escape: park what left the box this step beyond every radius, at rest

@@ -16,14 +16,14 @@ L0 = 0.01
 CORE = 0.9 * L0
 
 
-def _apply(pos, vel, kind):
+def _apply(pos, vel, kind, sweeps=1):
     pos = np.asarray(pos, np.float32)
     spec = SolverSpec(dim=2, l0=L0, domain_lo=tuple(pos.min(0) - 4 * L0), domain_hi=tuple(pos.max(0) + 4 * L0))
     x = jnp.asarray(pos)
     nbrs = make_neighbor_search(spec).allocate(x)
     geom = pair_geometry(x, nbrs.idx, far=1.0)
     kind = jnp.asarray(kind)
-    dr, du = hard_core(jnp.asarray(vel, jnp.float32), kind == SOLID, kind == WALL, geom, CORE)
+    dr, du = hard_core(jnp.asarray(vel, jnp.float32), kind == SOLID, kind == WALL, geom, CORE, sweeps)
     return np.asarray(dr), np.asarray(du)
 
 
@@ -54,6 +54,34 @@ def test_grains_moving_apart_keep_their_velocity_and_a_wall_takes_none_of_the_co
     np.testing.assert_allclose(dr[1], [0.0, 0.5 * (CORE - gap)], rtol=1e-5)
 
 
+def test_a_grain_in_a_notch_between_two_wall_particles_comes_to_rest_only_when_its_contacts_are_solved_together():
+    # the grain sits on two wall particles 0.85 l0 away, 33.7 degrees either side of the vertical
+    half = 0.5 * L0
+    height = np.sqrt((0.85 * L0) ** 2 - half ** 2)
+    pos = [[-half, 0.0], [half, 0.0], [0.0, height]]
+    vel = [[0.0, 0.0], [0.0, 0.0], [0.0, -0.5]]
+    _, one = _apply(pos, vel, [WALL, WALL, SOLID])
+    # one sweep: each contact removes the approach along it in full, 2 cos^2 = 1.38 times the fall in all
+    assert one[2, 1] + vel[2][1] > 0.15
+    _, together = _apply(pos, vel, [WALL, WALL, SOLID], sweeps=40)
+    np.testing.assert_allclose(together[2] + np.asarray(vel[2]), 0.0, atol=1e-3)  # at rest in the notch
+    np.testing.assert_allclose(together[:2], 0.0, atol=1e-12)  # the walls take nothing
+
+
+def test_contacts_solved_together_agree_with_one_sweep_on_a_single_pair_and_conserve_momentum():
+    gap = 0.5 * L0
+    pos, vel = [[0.0, 0.0], [gap, 0.0]], [[0.3, 0.1], [-0.1, 0.0]]
+    np.testing.assert_allclose(_apply(pos, vel, [SOLID, SOLID], sweeps=5)[1], _apply(pos, vel, [SOLID, SOLID])[1],
+                               atol=1e-6)
+    # a row of three grains pressed together: no pair approaches afterwards, momentum is kept
+    pos = [[0.0, 0.0], [0.8 * L0, 0.0], [1.6 * L0, 0.0]]
+    vel = np.array([[0.4, 0.0], [0.0, 0.0], [-0.4, 0.0]])
+    _, du = _apply(pos, vel, [SOLID, SOLID, SOLID], sweeps=60)
+    u = vel + du
+    assert u[0, 0] - u[1, 0] < 1e-3 and u[1, 0] - u[2, 0] < 1e-3
+    np.testing.assert_allclose(du.sum(0), 0.0, atol=1e-6)
+
+
 def test_fluid_and_far_pairs_take_no_part():
     # a fluid pair inside the core distance, and a solid pair beyond it
     pos = [[0.0, 0.0], [0.5 * L0, 0.0], [0.1, 0.0], [0.1 + 0.95 * L0, 0.0]]
@@ -67,6 +95,9 @@ def test_hard_core_ratio_is_validated_and_left_out_of_a_fluid_trace():
     with pytest.raises(ValueError, match="hard_core_ratio"):
         jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3, material="solid",
                            hard_core_ratio=1.0)
+    with pytest.raises(ValueError, match="hard_core_sweeps"):
+        jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3, material="solid",
+                           hard_core_ratio=0.9, hard_core_sweeps=0)
     physics.traced_terms.clear()
     fluid = jaxmps.build_scene("hydrostatic", l0=0.02, width=0.1, height=0.1, hard_core_ratio=0.9)
     simulate(fluid, t_end=5 * float(fluid.params.dt), progress=False)

@@ -52,7 +52,8 @@ def _approach_impulses(velocity, geometry: PairGeometry, contact, share):
     return u_i, normal, dv
 
 
-def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -> tuple[jax.Array, jax.Array]:
+def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit,
+              sweeps: int = 1) -> tuple[jax.Array, jax.Array]:
     """Position and velocity changes ``([rows, dim], [rows, dim])`` of the solid rows from their hard cores.
 
     A solid particle and a solid or fixed partner (wall, dummy) closer than ``distance_limit``
@@ -63,12 +64,24 @@ def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -
     overshooting). Fluid rows and fluid partners take no part. Piecewise linear in the positions,
     so it differentiates almost everywhere.
 
+    With one sweep (default) every contact removes its approach in full, as if it were the only one:
+    a grain resting in the notch between two wall particles has ``2 cos²(33.7°) = 1.38`` times its
+    approach removed and leaves the step moving up. ``sweeps > 1`` solves the contacts together
+    instead, by projected Jacobi on non-negative normal impulses ``Λ_ij = Λ_ji`` (per unit mass),
+
+        Λ_ij ← max(0, Λ_ij + a_ij / (c_i + c_j)),   a_ij the approach speed after the impulses so far,
+
+    ``c`` the number of contacts of each grain (0 for a fixed partner): an isolated pair or a grain
+    on one wall particle is exact after the first sweep, as with one sweep; contacts that share a
+    grain converge towards no approach anywhere without overshooting it.
+
     Args:
         velocity: ``[n, dim]`` velocities.
         solid: ``[n]`` bool, solid particles (the rows that get a hard core).
         static: ``[n]`` bool, walls and dummies (partners of infinite mass).
         geometry: pair geometry of the positions to correct.
         distance_limit: contact distance (m), ``hard_core_ratio · l0``.
+        sweeps: projected Jacobi sweeps of the normal velocities (static; ``hard_core_sweeps``).
     """
     note_traced("hard_core")
     solid_j = gather(solid, geometry)
@@ -76,7 +89,39 @@ def hard_core(velocity, solid, static, geometry: PairGeometry, distance_limit) -
     contact = (geometry.valid & own(solid, geometry)[:, None] & (solid_j | static_j)
                & (geometry.distance < distance_limit))
     share = jnp.where(static_j, 1.0, 0.5)
-    _, normal, du = _approach_impulses(velocity, geometry, contact, share)  # restitution 0
+    if sweeps == 1:
+        _, normal, du = _approach_impulses(velocity, geometry, contact, share)  # restitution 0
+    else:
+        normal, du = _contact_impulses(velocity, geometry, contact, static_j, sweeps)
     overlap = jnp.where(contact, 0.5 * share * (distance_limit - geometry.distance), 0.0)
     dr = -jnp.stack([slot_sum(overlap * normal[d]) for d in range(velocity.shape[-1])], axis=-1)
     return dr, du  # zero on every row that is not solid: only solid rows have contacts
+
+
+def _contact_impulses(velocity, geometry: PairGeometry, contact, static_j, sweeps: int):
+    """``(unit normals i -> j, dv [rows, dim])``: the contacts' normal approach removed together (see
+    :func:`hard_core`), by ``sweeps`` projected Jacobi iterations on non-negative pair impulses."""
+    dim = velocity.shape[-1]
+    rows = geometry.idx.shape[0]
+    n = velocity.shape[0]
+    safe_distance = jnp.where(geometry.distance > 0, geometry.distance, 1.0)
+    normal = [geometry.displacement[..., d] / safe_distance for d in range(dim)]  # i -> j
+    contacts = slot_sum(contact.astype(velocity.dtype))
+    contacts_j = jnp.where(static_j, 0.0, gather(jnp.concatenate([contacts, jnp.zeros((n - rows,), contacts.dtype)]),
+                                                 geometry))
+    step = jnp.where(contact, 1.0 / jnp.maximum(contacts[:, None] + contacts_j, 1.0), 0.0)
+    u_i = own(velocity, geometry)
+    padding = jnp.zeros((n - rows,), velocity.dtype)
+
+    def change(impulse):
+        return [-slot_sum(impulse * normal[d], read_by_neighbours=True) for d in range(dim)]
+
+    def sweep(_, impulse):
+        dv = change(impulse)
+        approach = sum((u_i[:, d, None] + dv[d][:, None]
+                        - jnp.where(static_j, 0.0, gather(velocity[:, d] + jnp.concatenate([dv[d], padding]), geometry)))
+                       * normal[d] for d in range(dim))  # > 0: closing in
+        return jnp.maximum(impulse + step * approach, 0.0)
+
+    impulse = jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros(geometry.distance.shape, velocity.dtype))
+    return normal, jnp.stack(change(impulse), axis=-1)
