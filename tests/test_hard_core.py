@@ -55,13 +55,13 @@ def test_grains_moving_apart_keep_their_velocity_and_a_wall_takes_none_of_the_co
 
 
 def test_a_grain_in_a_notch_between_two_wall_particles_comes_to_rest_only_when_its_contacts_are_solved_together():
-    # the grain sits on two wall particles 0.85 l0 away, 33.7 degrees either side of the vertical
+    # the grain sits on two wall particles 0.85 l0 away, 36 degrees either side of the vertical
     half = 0.5 * L0
     height = np.sqrt((0.85 * L0) ** 2 - half ** 2)
     pos = [[-half, 0.0], [half, 0.0], [0.0, height]]
     vel = [[0.0, 0.0], [0.0, 0.0], [0.0, -0.5]]
     _, one = _apply(pos, vel, [WALL, WALL, SOLID])
-    # one sweep: each contact removes the approach along it in full, 2 cos^2 = 1.38 times the fall in all
+    # one sweep: each contact removes the approach along it in full, 2 cos^2(36 deg) = 1.31 times the fall in all
     assert one[2, 1] + vel[2][1] > 0.15
     _, together = _apply(pos, vel, [WALL, WALL, SOLID], sweeps=40)
     np.testing.assert_allclose(together[2] + np.asarray(vel[2]), 0.0, atol=1e-3)  # at rest in the notch
