@@ -4,7 +4,7 @@
     python benchmarks/heap_creep.py --configs default    # the default implicit solve, for comparison
 
 The repose heap of the test suite (l0 = 1 cm, 0.12 m column, μ = 0.4) runs until
-:func:`jaxmps.observables.settled_stop` says it is at rest (max speed < 1 mm/s for 0.1 s) or 4 s
+:func:`jaxmps.observables.settled_stop` says it is at rest (max speed < 1 mm/s for 0.1 s) or ``--settle-limit`` (4 s)
 have passed, and is then held for 1 s more. For each configuration the table gives the speeds
 over the hold (max, the 95th percentile of each frame's speeds at its worst frame, the median),
 the largest displacement of a grain over the hold, and where the fastest grains sit: how many
@@ -80,6 +80,9 @@ def main():
                         help=f"comma-separated, from {sorted(CONFIGS)}")
     parser.add_argument("--perturbed", type=int, default=0,
                         help="run N starts perturbed by up to 0.05 l0 (seed 5) instead of the lattice start")
+    parser.add_argument("--settle-limit", type=float, default=4.0,
+                        help="longest settling run (s) before the hold starts")
+    parser.add_argument("--lattice", action="store_true", help="with --perturbed, also run the lattice start")
     parser.add_argument("--name", default="heap_creep")
     args = parser.parse_args()
     rows = []
@@ -89,9 +92,12 @@ def main():
 
             base = jaxmps.build_scene("repose", l0=0.01, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
                                       **CONFIGS[c])
-            rows += [run(c, CONFIGS[c], start=x) for x in perturbed_positions(base, args.perturbed, 0.05, seed=5)]
+            if args.lattice:
+                rows.append(run(c, CONFIGS[c], settle_limit=args.settle_limit))
+            rows += [run(c, CONFIGS[c], settle_limit=args.settle_limit, start=x)
+                     for x in perturbed_positions(base, args.perturbed, 0.05, seed=5)]
         else:
-            rows.append(run(c, CONFIGS[c]))
+            rows.append(run(c, CONFIGS[c], settle_limit=args.settle_limit))
     header = ["config", "start", "settled (s)", "hold max (mm/s)", "p95, worst frame (mm/s)", "median (mm/s)",
               "max displacement in 1 s (mm)", "fastest 5/frame: grains above (median)",
               "fastest 5/frame in the top 2 layers", "angle (°)", "wall (s)"]
@@ -100,7 +106,7 @@ def main():
               r["hold_max_displacement_mm"], r["fastest_grains_above_median"],
               f"{100 * r['fastest_in_surface_layers']:.0f} %", r["angle_deg"], r["wall_s"]] for r in rows]
     notes = ("Repose heap, l0 = 1 cm, 0.12 x 0.12 m column, mu = 0.4, lattice or perturbed start (column start), run until settled "
-             "(max speed < 1 mm/s for 0.1 s) or 4 s, then held 1 s (frames every 0.05 s). "
+             f"(max speed < 1 mm/s for 0.1 s) or {args.settle_limit:g} s, then held 1 s (frames every 0.05 s). "
              "'pairwise-hard-core': friction_stage=pairwise, hard_core_ratio=0.9, gradient_correction=False "
              "(30 friction sweeps, the default count); '-column-load': c_w=1, c_x=0.5 (the strip one column wide, its load "
              "counted whole), 60 sweeps; '-contacts': hard_core_sweeps=10. 'perturbed': moving particles displaced by up to 0.05 l0 (seed 5).")
