@@ -5,9 +5,10 @@
 
 For each μ and each normal force (``stacking``: the paper's C_w W_i; ``pressure``: Coulomb with the
 solved pressure) an ensemble of ``--members`` initial conditions (moving particles displaced by up to
-±0.05 l0) runs as one vmapped rollout; the table gives the mean and spread of the robust angle
+±0.05 l0) runs as one compiled batch (its members one after another on the CPU); the table gives the mean and spread of the robust angle
 (:func:`jaxmps.observables.repose_angle_deg`), against tan θ = μ (Glover 1995) and the per-particle
-force balance of the stacking model, sin θ = μ C_w (2 C_x + 1) (docs/model.md).
+force balance (docs/model.md, *Force balance*): the surface row holds ``sin θ = μ C_w`` with the stacking
+weight (``μ / 2`` with the pressure), the row below it ``sin θ = μ C_w (2 C_x + 1)``.
 """
 
 from __future__ import annotations
@@ -75,6 +76,43 @@ def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", o
     return rows
 
 
+def surface_row_deg(friction, mu, options):
+    """Steepest slope the surface row holds on its own (docs/model.md, *Force balance*) → degrees.
+
+    A surface particle's normal force is its own weight times ``C_w`` with the stacking weight
+    (``sin θ = μ C_w``), and the half particle below its centre, ``m g / 2``, with the pressure
+    (``sin θ = μ / 2``); deeper rows hold steeper slopes.
+    """
+    if options.get("stacking_includes_self", True) is False:
+        return 0.0
+    load = float(options.get("c_w", 0.65)) if friction == "stacking" else 0.5
+    return math.degrees(math.asin(min(1.0, mu * load)))
+
+
+def report(name_out, config, rows, frictions, expected, machine_info=None):
+    """Writes the table of ``rows`` (``expected``: the row count of the complete run)."""
+    complete = len(rows) == expected
+    rows = sorted(rows, key=lambda r: (frictions.index(r["friction"]), r["mu"]))
+    options = config["options"]
+    table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}",
+              f"{int(np.sum(np.isfinite(r['angles'])))} of {len(r['angles'])}", r["glover_deg"],
+              surface_row_deg(r["friction"], r["mu"], options), r["force_balance_deg"],
+              r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
+    write(name_out, dict(config, rows=rows, complete=complete),
+          ["normal force", "μ", "θ (deg, mean ± std)", "members with a flank", "tan θ = μ (deg)",
+           "surface row (deg)", "row below it / Coulomb (deg)",
+           "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
+          notes=f"Scene {config['scene']} {options}, t = {config['t_end']} s, friction_stage = {config['stage']}, "
+                f"{config['members']} perturbed initial conditions per row. A member without a flank (no 3 surface "
+                f"bins between 20 % and 80 % of the crest height: a flat layer) has no angle; mean and spread are over "
+                f"the others. 'surface row': the steepest slope a surface particle holds on its own load "
+                f"(stacking: sin θ = μ C_w; pressure: sin θ = μ/2, the half particle below its centre); 'row below "
+                f"it / Coulomb': with the stacking weight the next row down (sin θ = μ C_w (2 C_x + 1)), with the "
+                f"pressure the continuum's tan θ = μ (docs/model.md, *Force balance*)."
+                + ("" if complete else f" Incomplete: {len(rows)} of {expected} rows so far."),
+          machine_info=machine_info)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -106,27 +144,13 @@ def main():
             ran_on = old.get("machine") if args.report_only else None
             print(f"resuming: {len(done)} rows kept", flush=True)
 
-    def report(rows):
-        complete = len(rows) == len(mus) * len(frictions)
-        rows = sorted(rows, key=lambda r: (frictions.index(r["friction"]), r["mu"]))
-        table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}",
-                  f"{int(np.sum(np.isfinite(r['angles'])))} of {len(r['angles'])}", r["glover_deg"],
-                  r["force_balance_deg"], r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
-        write(name_out, dict(config, rows=rows, complete=complete),
-              ["normal force", "μ", "θ (deg, mean ± std)", "members with a flank", "tan θ = μ (deg)",
-               "force balance (deg)",
-               "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
-              notes=f"Scene {name} {options}, t = {t_end} s, friction_stage = {args.stage}, {args.members} perturbed "
-                    f"initial conditions per row. A member without a flank (no 3 surface bins between 20 % and "
-                    f"80 % of the crest height: a flat layer) has no angle; mean and spread are over the others."
-                    + ("" if complete else f" Incomplete: {len(rows)} of {len(mus) * len(frictions)} rows so far."),
-              machine_info=ran_on)
-
+    expected = len(mus) * len(frictions)
     if args.report_only:
-        report(done)
+        report(name_out, config, done, frictions, expected, machine_info=ran_on)
         return
 
-    run(name, options, mus, frictions, args.members, t_end, args.stage, on_row=report, done=done)
+    run(name, options, mus, frictions, args.members, t_end, args.stage,
+        on_row=lambda rows: report(name_out, config, rows, frictions, expected), done=done)
 
 
 if __name__ == "__main__":
