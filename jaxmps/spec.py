@@ -185,6 +185,10 @@ class SolverSpec:
             by CG; unlike the neighbour-mean condition it resists uniform shear, so a sliding
             layer decelerates at the Coulomb rate.
         friction_sweeps: projected Jacobi sweeps of the ``"implicit"`` and ``"pairwise"`` friction solves.
+        static_friction_ratio: static over kinetic friction coefficient of the ``"pairwise"`` solve
+            (beyond the paper). A contact whose two sides moved apart by less than ``0.1 |g| dt`` at
+            the start of the step sticks and carries this ratio times ``μ`` times its load; sliding
+            contacts carry ``μ``. 1 (default) leaves it out of the trace.
         plastic_nu_max: cap of the ``"viscoplastic"`` plastic viscosity (m²/s), where the material
             barely deforms; larger values stiffen the linear solve.
         plastic_max_iter: CG iteration cap of the ``"viscoplastic"`` solve (its tolerance is :attr:`cg_tol_model`).
@@ -245,6 +249,7 @@ class SolverSpec:
     friction: str = "none"
     friction_stage: str = "implicit"
     friction_sweeps: int = 30
+    static_friction_ratio: float = 1.0
     plastic_nu_max: float = 50.0
     plastic_max_iter: int = 400
     stacking_includes_self: bool = True
@@ -329,6 +334,12 @@ class SolverSpec:
         if not 0.0 <= self.hard_core_ratio < 1.0:
             fail("hard_core_ratio", self.hard_core_ratio, "must lie in [0, 1) (0 disables the hard core; 0.9 is "
                  "measured in docs/model.md)")
+        if not 1.0 <= self.static_friction_ratio <= 3.0:
+            fail("static_friction_ratio", self.static_friction_ratio,
+                 "static over kinetic friction must lie in [1, 3] (1, the default, is one coefficient)")
+        if self.static_friction_ratio != 1.0 and self.friction_stage != "pairwise":
+            fail("static_friction_ratio", self.static_friction_ratio,
+                 "only the pairwise friction solve has contacts that stick; set friction_stage='pairwise'")
         if self.hard_core_sweeps < 1:
             fail("hard_core_sweeps", self.hard_core_sweeps, "need at least one sweep (1 is the default)")
         if self.neighbor_skin < 0:

@@ -166,8 +166,13 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
 
     crossing = contact_crossing_constant(spec.dim, spec.re_density)
 
-    def contact_friction(velocity, position, pressure_rows, kind_all, geometry, params, rows):
-        """Velocity change ``[rows, dim]`` of pairwise Coulomb friction (``friction_stage="pairwise"``)."""
+    def contact_friction(velocity, position, pressure_rows, kind_all, geometry, params, rows, start_velocity):
+        """Velocity change ``[rows, dim]`` of pairwise Coulomb friction (``friction_stage="pairwise"``).
+
+        ``start_velocity``: ``[n, dim]`` velocities at the start of the step; with
+        ``static_friction_ratio > 1`` a contact whose two sides moved apart by less than a tenth of
+        one step's gravity, ``0.1 |g| dt``, sticks and carries that ratio times its capacity.
+        """
         solid = kind_all == SOLID
         static = (kind_all == WALL) | (kind_all == DUMMY)
         solid_j = gather(solid, geometry)
@@ -182,6 +187,13 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
         else:
             pair_load = jnp.where(static_j, load[:, None], 0.5 * (load[:, None] + load_j))
         capacity = params.mu * params.dt / particle_mass(spec, params.rho) * pair_load * w_contact / crossing
+        if spec.static_friction_ratio != 1.0:
+            # static friction above kinetic: a contact at rest at the start of the step holds more
+            relative_sq = sum((start_velocity[:rows, d, None]
+                               - jnp.where(static_j, 0.0, gather(start_velocity[:, d], geometry))) ** 2
+                              for d in range(spec.dim))  # [rows, k], one coordinate at a time
+            at_rest = relative_sq < (0.1 * params.dt) ** 2 * jnp.sum(params.gravity ** 2)
+            capacity = jnp.where(at_rest, spec.static_friction_ratio * capacity, capacity)
         return pairwise_friction(velocity, solid, static, geometry, w_contact, capacity, spec.friction_sweeps)
 
     def explicit_acceleration(state, kind_all, geometry, carries_pressure_j, params, rows):
@@ -342,7 +354,8 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "pairwise":
             with jax.named_scope("friction"):
-                du = contact_friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, params, rows)
+                du = contact_friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, params, rows,
+                                      state.velocity)
                 velocity = velocity + du
                 position = position + dt * du
 

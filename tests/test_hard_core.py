@@ -138,3 +138,34 @@ def test_with_pairwise_friction_and_no_gradient_correction_the_heap_angle_follow
     angle = jaxmps.observables.repose_angle_deg(np.asarray(result.state.position), np.asarray(scene.state.kind),
                                                 scene.spec.l0)
     assert abs(angle - np.degrees(np.arctan(mu))) < 5.0, angle
+
+
+def _tilted_row_end_speed(static_friction_ratio, sin_tilt=0.38, t_end=0.6):
+    """Largest grain speed (m/s) after ``t_end`` of a row of five grains at rest on a floor under gravity
+    tilted along the floor by ``asin(sin_tilt)``, μ = 0.4, the column-load hard-core configuration."""
+    import dataclasses
+    import math
+
+    scene = jaxmps.build_scene("granular-collapse", l0=L0, width=5 * L0, height=L0, floor_length=0.3, mu=0.4,
+                               friction_stage="pairwise", hard_core_ratio=0.9, gradient_correction=False,
+                               c_w=1.0, c_x=0.5, hard_core_sweeps=10, friction_sweeps=60,
+                               static_friction_ratio=static_friction_ratio)
+    g = float(jnp.linalg.norm(scene.params.gravity))
+    tilted = jnp.asarray([g * sin_tilt, -g * math.sqrt(1 - sin_tilt**2)], scene.params.gravity.dtype)
+    scene = dataclasses.replace(scene, params=scene.params.replace(gravity=tilted))
+    final = simulate(scene, t_end=t_end, progress=False).state
+    solid = np.asarray(scene.state.kind) == SOLID
+    return float(np.linalg.norm(np.asarray(final.velocity)[solid], axis=-1).max())
+
+
+def test_static_friction_above_kinetic_holds_a_row_that_one_coefficient_lets_slide():
+    """Measured at 0.6 s: 26 mm/s with one coefficient, 0.07 mm/s with static friction 1.5 times kinetic."""
+    assert _tilted_row_end_speed(1.0) > 5e-3  # still sliding down the tilted floor
+    assert _tilted_row_end_speed(1.5) < 1e-3  # stuck: its contacts at rest carry 1.5 μ
+
+
+def test_static_friction_ratio_is_validated():
+    with pytest.raises(ValueError, match="static_friction_ratio"):
+        jaxmps.build_scene("repose", l0=0.02, mu=0.4, friction_stage="pairwise", static_friction_ratio=0.9)
+    with pytest.raises(ValueError, match="friction_stage='pairwise'"):
+        jaxmps.build_scene("repose", l0=0.02, mu=0.4, static_friction_ratio=1.2)
