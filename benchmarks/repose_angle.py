@@ -5,10 +5,11 @@
 
 For each μ and each normal force (``stacking``: the paper's C_w W_i; ``pressure``: Coulomb with the
 solved pressure) an ensemble of ``--members`` initial conditions (moving particles displaced by up to
-±0.05 l0) runs as one compiled batch (its members one after another on the CPU); the table gives the mean and spread of the robust angle
-(:func:`jaxmps.observables.repose_angle_deg`), against tan θ = μ (Glover 1995) and the per-particle
-force balance (docs/model.md, *Force balance*): the surface row holds ``sin θ = μ C_w`` with the stacking
-weight (``μ / 2`` with the pressure), the row below it ``sin θ = μ C_w (2 C_x + 1)``.
+±0.05 l0) runs as one compiled batch (its members one after another on the CPU); the table gives the
+mean and spread of the robust angle (:func:`jaxmps.observables.repose_angle_deg`), against tan θ = μ
+(Glover 1995) and the per-particle force balance (docs/model.md, *Force balance*): the surface row
+holds ``sin θ = μ C_w`` with the stacking weight (``μ / 2`` with the pressure), the row below it
+``sin θ = μ C_w (2 C_x + 1)``.
 """
 
 from __future__ import annotations
