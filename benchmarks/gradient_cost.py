@@ -1,6 +1,7 @@
 """Gradient cost and memory of whole-rollout derivatives (issue: differentiable rollouts).
 
-    python benchmarks/gradient_cost.py            # paper resolution, about 10 min on 2 cores
+    python benchmarks/gradient_cost.py            # paper resolution, about 15 min on 2 cores
+    python benchmarks/gradient_cost.py --cost-only --rounds 7 --name gradient_cost_7_rounds
 
 * Cost: wall time of the ensemble-mean run-out (value), of value + forward-mode Jacobian with respect
   to 2 parameters (μ, C_x) and of value + reverse-mode gradient (``jax.checkpoint`` over chunks of
@@ -41,7 +42,11 @@ def temp_bytes(fn, *args):
 def main():
     import argparse
 
-    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (median over them)")
+    parser.add_argument("--cost-only", action="store_true", help="time the three calls, skip the memory table")
+    parser.add_argument("--name", default="gradient_cost")
+    args = parser.parse_args()
     import jax.numpy as jnp
 
     theta = jnp.asarray([0.4, 1.0], jnp.float32)
@@ -56,7 +61,7 @@ def main():
     for _, call in calls:
         call()  # compile
     times = {name: [] for name, _ in calls}
-    for _ in range(3):  # interleaved, median of three: single timings on this machine vary by 15 % or more
+    for _ in range(args.rounds):  # interleaved, medians: single timings on this machine vary by 15 % or more
         for name, call in calls:
             t0 = time.perf_counter()
             call()
@@ -67,6 +72,21 @@ def main():
         print(name, times[name], flush=True)
     cost["forward_ratio"] = cost["forward_jacobian_2_s"] / cost["value_s"]
     cost["reverse_ratio"] = cost["reverse_gradient_2_s"] / cost["value_s"]
+    # the same ratios taken within each round (a value and a Jacobian timed back to back), then the median
+    for key, name in (("forward_ratio_per_round", "forward_jacobian_2"), ("reverse_ratio_per_round", "reverse_gradient_2")):
+        cost[key] = float(np.median(np.asarray(times[name]) / np.asarray(times["value"])))
+    notes = (f"Cost over {n_cost} steps (median of {args.rounds} interleaved calls after compilation): value "
+             f"{cost['value_s']:.1f} s, value + forward Jacobian {cost['forward_jacobian_2_s']:.1f} s "
+             f"({cost['forward_ratio']:.2f}x; median of the per-round ratios {cost['forward_ratio_per_round']:.2f}x), "
+             f"value + reverse gradient {cost['reverse_gradient_2_s']:.1f} s ({cost['reverse_ratio']:.2f}x; "
+             f"per round {cost['reverse_ratio_per_round']:.2f}x).")
+    if args.cost_only:
+        rows = [[name, args.rounds, f"{np.median(times[name]):.2f}", " ".join(f"{t:.2f}" for t in times[name])]
+                for name, _ in calls]
+        common.write(args.name, dict(cost=cost, cost_steps=n_cost, rounds=args.rounds),
+                     ["call", "rounds", "median (s)", "each round (s)"], rows,
+                     notes="Solid dam break, l0 = 5 mm (3,032 particles), 1 member, run-out of (mu, c_x). " + notes)
+        return
 
     memory = []
     for n in [500, 1000, 2000, 5000]:
@@ -87,15 +107,11 @@ def main():
               f"{r['reverse_checkpointed_mb']:.1f}", f"{r['reverse_plain_mb']:.1f}"] for r in memory]
     table.append(["log–log slope", "", f"{slopes['value_mb']:.2f}", f"{slopes['forward_mb']:.2f}",
                   f"{slopes['reverse_checkpointed_mb']:.2f}", f"{slopes['reverse_plain_mb']:.2f}"])
-    common.write("gradient_cost", dict(cost=cost, cost_steps=n_cost, memory=memory, slopes=slopes),
+    common.write(args.name, dict(cost=cost, cost_steps=n_cost, rounds=args.rounds, memory=memory, slopes=slopes),
                  ["steps", "chunk", "value (MiB)", "forward, 2 params (MiB)", "reverse, checkpointed (MiB)",
                   "reverse, no checkpoint (MiB)"], table,
                  notes=(f"Solid dam break, l0 = 5 mm (3,032 particles), 1 member, run-out of (mu, c_x). Memory: XLA "
-                        f"temporary buffers of the compiled function. Cost over {n_cost} steps (median of 3 interleaved calls "
-                        f"after compilation): value "
-                        f"{cost['value_s']:.1f} s, value + forward Jacobian {cost['forward_jacobian_2_s']:.1f} s "
-                        f"({cost['forward_ratio']:.2f}x), value + reverse gradient {cost['reverse_gradient_2_s']:.1f} s "
-                        f"({cost['reverse_ratio']:.2f}x)."))
+                        f"temporary buffers of the compiled function. " + notes))
 
 
 if __name__ == "__main__":

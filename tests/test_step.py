@@ -69,6 +69,39 @@ def test_grad_of_final_state_wrt_viscosity_is_finite_and_matches_fd(x64):
     assert float(fwd) == pytest.approx(float(g), rel=1e-6)
 
 
+@pytest.mark.parametrize("material, names", [("fluid", ("nu", "dt")), ("solid", ("mu", "c_w", "c_x", "dt"))])
+def test_single_step_passes_check_grads(x64, material, names):
+    """``jax.test_util.check_grads`` (forward and reverse, against finite differences) on one step
+    of a moving dam break with respect to its traced parameters, float64. The step starts from the
+    state after a few steps, where every particle moves (the friction direction is not at its
+    zero-relative-velocity branch)."""
+    from jax.test_util import check_grads
+
+    scene = jaxmps.build_scene("dam-break", material=material, l0=0.02, width=0.1, height=0.2,
+                               tank_width=0.3, tank_height=0.3, dtype=jnp.float64, cg_tol=1e-12,
+                               **({"nu": 1e-3} if material == "fluid" else {}))
+    search = make_neighbor_search(scene.spec)
+    nbrs = search.allocate(scene.state.position, extra_capacity=8)
+    step = jax.jit(jaxmps.make_step(scene.spec, search))
+    state = scene.state
+    for _ in range(5):
+        state, nbrs, diag = step(state, nbrs, scene.params)
+        assert int(diag.flags) == 0
+    moving = np.asarray(state.kind) < jaxmps.WALL
+
+    def velocity_after_step(*values):
+        params = scene.params.replace(**dict(zip(names, values)))
+        new, _, _ = step(state, nbrs, params)
+        return new.velocity[moving]
+
+    values = tuple(jnp.asarray(float(getattr(scene.params, n)), jnp.float64) for n in names)
+    # the step does respond to every parameter checked
+    tangents = [jax.jvp(lambda v, k=k: velocity_after_step(*values[:k], v, *values[k + 1:]),
+                        (values[k],), (jnp.ones((), jnp.float64),))[1] for k in range(len(names))]
+    assert all(float(jnp.abs(t).max()) > 0 for t in tangents), names
+    check_grads(velocity_after_step, values, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
 def test_fluid_step_never_traces_friction_and_solid_never_traces_viscosity():
     for material, present, absent in [("fluid", "viscosity", ("friction", "stacking_weight")),
                                       ("solid", "friction", ("viscosity",))]:
