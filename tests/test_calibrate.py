@@ -41,6 +41,31 @@ def test_recovers_mu_from_both_sides(target_runout, start, tmp_path):
     assert (tmp_path / "calibration.png").stat().st_size > 0
 
 
+SLOPE = dict(l0=0.01, height=0.06, slope_deg=45.0)  # a 45° heap slumping for 0.15 s: angle 4-44° for mu 0.15-0.9
+
+
+@pytest.fixture(scope="module")
+def target_angle():
+    """The synthetic measurement: the 4-member mean angle at mu = 0.35 from other perturbations (seed 11)."""
+    scene = jaxmps.build_scene("slope", mu=0.35, **SLOPE)
+    objective = make_objective(scene, ["mu"], ["repose_angle_deg"], 0.15, members=4, seed=11)
+    return float(objective.value(np.array([0.35]))[0][0])
+
+
+@pytest.mark.parametrize("start", [0.15, 0.7])
+def test_recovers_mu_from_an_angle_of_repose_from_both_sides(target_angle, start):
+    """The issue's synthetic recovery on an angle: mu within 3 % in at most 20 iterations. The secant
+    Jacobian, as for every angle fit: the rollout derivative of this angle is right locally (the
+    finite-difference test above) but the angle jumps between neighbouring mu, so from 0.15 and 0.7
+    the rollout-Jacobian fit stops at 0.18 and 0.63. The fit's ensemble (seed 0) reads the angle at
+    mu = 0.35 about 0.5° below the measurement's (4 members; it fits 0.3567, +1.9 %, from both sides)."""
+    result = calibrate("slope", {"repose_angle_deg": target_angle}, ["mu"], t_end=0.15, members=4, mu=start,
+                       tol=0.1, jacobian="secant", progress=False, **SLOPE)
+    assert result.converged and result.iterations <= 20, result.stop_reason
+    assert abs(result.fitted["mu"] - 0.35) < 0.03 * 0.35, result.fitted
+    assert abs(result.observables["repose_angle_deg"] - target_angle) < 0.1
+
+
 def test_mu_and_c_w_from_one_measurement_are_flagged(target_runout):
     result = calibrate("granular-collapse", {"runout_m": target_runout}, ["mu", "c_w"], t_end=T_END, members=2,
                        max_iter=1, progress=False, **SMALL)

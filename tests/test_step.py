@@ -73,8 +73,8 @@ def test_grad_of_final_state_wrt_viscosity_is_finite_and_matches_fd(x64):
 def test_single_step_passes_check_grads(x64, material, names):
     """``jax.test_util.check_grads`` (forward and reverse, against finite differences) on one step
     of a moving dam break with respect to its traced parameters, float64. The step starts from the
-    state after a few steps, where every particle moves (the friction direction is not at its
-    zero-relative-velocity branch)."""
+    state after five steps, when the column has begun to fall and shed, so that the solid's friction
+    is at its limit somewhere and its velocities depend on μ, C_w and C_x."""
     from jax.test_util import check_grads
 
     scene = jaxmps.build_scene("dam-break", material=material, l0=0.02, width=0.1, height=0.2,
@@ -95,10 +95,11 @@ def test_single_step_passes_check_grads(x64, material, names):
         return new.velocity[moving]
 
     values = tuple(jnp.asarray(float(getattr(scene.params, n)), jnp.float64) for n in names)
-    # the step does respond to every parameter checked
+    # the step does respond to every parameter checked: some velocity moves by > 1 mm/s per unit
     tangents = [jax.jvp(lambda v, k=k: velocity_after_step(*values[:k], v, *values[k + 1:]),
                         (values[k],), (jnp.ones((), jnp.float64),))[1] for k in range(len(names))]
-    assert all(float(jnp.abs(t).max()) > 0 for t in tangents), names
+    sizes = [float(jnp.abs(t).max()) for t in tangents]
+    assert min(sizes) > 1e-3, dict(zip(names, sizes))
     check_grads(velocity_after_step, values, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
