@@ -55,8 +55,9 @@ def target_angle():
 @pytest.mark.parametrize("start", [0.15, 0.7])
 def test_recovers_mu_from_an_angle_of_repose_from_both_sides(target_angle, start):
     """The issue's synthetic recovery on an angle: mu within 3 % in at most 20 iterations. The secant
-    Jacobian, as for every angle fit: the rollout derivative of this angle is right locally (the
-    finite-difference test above) but the angle jumps between neighbouring mu, so from 0.15 and 0.7
+    Jacobian, as for every angle fit: the rollout derivative of an angle is right locally
+    (``test_angle_of_repose_rollout_gradient_matches_finite_differences_float64``) but the angle
+    jumps between neighbouring mu, so from 0.15 and 0.7
     the rollout-Jacobian fit stops at 0.18 and 0.63. The fit's ensemble (seed 0) reads the angle at
     mu = 0.35 about 0.5° below the measurement's (4 members; it fits 0.3567, +1.9 %, from both sides)."""
     result = calibrate("slope", {"repose_angle_deg": target_angle}, ["mu"], t_end=0.15, members=4, mu=start,
