@@ -1,7 +1,7 @@
 """Sweep throughput: a vmapped batch of parameter sets against a serial loop over the same sets.
 
     python benchmarks/sweep_throughput.py [--sizes 1,2,4,8,16,32] [--l0 0.01] [--t-end 0.05] [--repeats 3]
-        [--host-devices N]
+        [--host-devices N] [--group 2]
 
 Throughput = members × simulated seconds per wall second, after compilation
 (each configuration is run once to compile, then timed ``--repeats`` times, the three ways
@@ -13,7 +13,10 @@ after another inside one compiled program on one device (``lax.map``, the plain 
 core) with each device running its block one member after another (``shard_map``, what
 :func:`jaxmps.sweep` and ``jaxmps sweep`` do on a CPU), and a Python loop over a jitted rollout on
 one device; and the same split with each device's whole block vmapped in lockstep (what a GPU
-runs). A batch smaller than the device count runs on one device, as in :func:`jaxmps.sweep`.
+runs). Two more run the batch vmapped in lockstep groups of ``--group`` neighbouring members
+(``vmap_width``; the members are in parameter order, as :func:`jaxmps.sweep` orders them), the groups
+one after another: on one device, and on each device of the split. A batch smaller than the device
+count runs on one device, as in :func:`jaxmps.sweep`.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="timed calls of each way, interleaved")
     ap.add_argument("--host-devices", type=int, default=None,
                     help="CPU devices of the sharded way (default: the usable cores)")
+    ap.add_argument("--group", type=int, default=2, help="members of a lockstep group in the grouped ways")
     args = ap.parse_args()
     n_host = args.host_devices or len(os.sched_getaffinity(0))
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -70,6 +74,9 @@ def main():
     n_dev = mesh.size
     sharded = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, n_dev, mesh))
     sharded_vmaps = {}  # by batch size: each device's whole block vmapped (what a GPU runs)
+    grouped = jax.jit(batch_runner(scene.spec, search, n_steps, scene.state, nbrs, args.group))
+    sharded_grouped = jax.jit(sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs,
+                                                   args.group * n_dev, mesh))
     rows, results = [], []
     for size in [int(s) for s in args.sizes.split(",")]:
         members = [dict(nu=float(v)) for v in np.geomspace(1e-6, 1e-2, size)]
@@ -95,12 +102,19 @@ def main():
         def run_sharded_vmap():
             return sharded_vmaps[padded_size](params_sharded) if size >= n_dev else batched(params)
 
+        def run_grouped():
+            return grouped(params)
+
+        def run_sharded_grouped():
+            return sharded_grouped(params_sharded) if size >= n_dev else grouped(params)
+
         def run_loop():
             for m in members:
                 out = single(scene.params.replace(nu=jnp.asarray(m["nu"], scene.params.nu.dtype)))
             return out
 
-        ways = dict(vmap=run_vmap, map=run_map, sharded=run_sharded, sharded_vmap=run_sharded_vmap, loop=run_loop)
+        ways = dict(vmap=run_vmap, map=run_map, sharded=run_sharded, sharded_vmap=run_sharded_vmap,
+                    grouped=run_grouped, sharded_grouped=run_sharded_grouped, loop=run_loop)
         for run in ways.values():
             jax.block_until_ready(run())  # compile
         walls = {name: [] for name in ways}
@@ -111,19 +125,26 @@ def main():
                 walls[name].append(time.perf_counter() - t0)
                 if name == "vmap":
                     flags = out[1]
-        t_batch, t_map, t_sharded, t_sharded_vmap, t_loop = (float(np.median(walls[name])) for name in ways)
+        t_batch, t_map, t_sharded, t_sharded_vmap, t_grouped, t_sharded_grouped, t_loop = (
+            float(np.median(walls[name])) for name in ways)
         sim = size * n_steps * float(scene.params.dt)
         r = dict(batch=size, wall_batch_s=t_batch, wall_map_s=t_map, wall_sharded_s=t_sharded, wall_loop_s=t_loop,
                  throughput_batch=sim / t_batch, throughput_map=sim / t_map, throughput_sharded=sim / t_sharded,
                  throughput_loop=sim / t_loop, speedup=t_loop / t_batch, speedup_map=t_loop / t_map,
                  speedup_sharded=t_loop / t_sharded, wall_sharded_vmap_s=t_sharded_vmap,
                  speedup_sharded_vmap=t_loop / t_sharded_vmap, overflow=bool(np.any(np.asarray(flags) & 1)),
+                 wall_grouped_s=t_grouped, speedup_grouped=t_loop / t_grouped,
+                 wall_sharded_grouped_s=t_sharded_grouped, speedup_sharded_grouped=t_loop / t_sharded_grouped,
                  walls_s=walls, speedup_sharded_range=[min(walls["loop"]) / max(walls["sharded"]),
-                                                       max(walls["loop"]) / min(walls["sharded"])])
+                                                       max(walls["loop"]) / min(walls["sharded"])],
+                 speedup_sharded_grouped_range=[min(walls["loop"]) / max(walls["sharded_grouped"]),
+                                                max(walls["loop"]) / min(walls["sharded_grouped"])])
         results.append(r)
         rows.append([size, t_batch, t_map, t_sharded, t_loop, r["throughput_sharded"], r["throughput_loop"],
                      r["speedup"], r["speedup_map"], r["speedup_sharded"],
-                     "{:.2f}-{:.2f}".format(*r["speedup_sharded_range"]), r["speedup_sharded_vmap"]])
+                     "{:.2f}-{:.2f}".format(*r["speedup_sharded_range"]), r["speedup_sharded_vmap"],
+                     r["speedup_grouped"], r["speedup_sharded_grouped"],
+                     "{:.2f}-{:.2f}".format(*r["speedup_sharded_grouped_range"])])
         print(rows[-1], flush=True)
     notes = (f"Medians of {args.repeats} timed calls of each way, interleaved; 'loop/sharded range': the smallest "
              f"and largest ratio any two of those calls give. "
@@ -134,13 +155,17 @@ def main():
              f"the plain rollout) on one device. 'sharded': the batch split over {n_dev} CPU host devices "
              f"(shard_map, no communication between them), each device running its block as 'map' does: what "
              f"jaxmps.sweep and 'jaxmps sweep' run on this CPU. 'sharded vmap': the same split with "
-             f"each device's whole block vmapped in lockstep (vmap_width=None, what a GPU runs). 'loop': a Python loop over the jitted rollout "
+             f"each device's whole block vmapped in lockstep (vmap_width=None, what a GPU runs). 'grouped': "
+             f"the batch vmapped in lockstep groups of {args.group} neighbouring members (nu in increasing order), "
+             f"the groups one after another, on one device; 'sharded grouped': the same on each of the {n_dev} "
+             f"devices' blocks (vmap_width={args.group * n_dev}). 'loop': a Python loop over the jitted rollout "
              f"on one device. All ways share the process's {n_dev} host devices and the machine's cores.")
     common.write("sweep_throughput", dict(sizes=results, particles=scene.state.n_particles, steps=n_steps,
-                                          host_devices=n_dev),
+                                          host_devices=n_dev, group=args.group),
                  ["batch", "wall vmap (s)", "wall map (s)", "wall sharded (s)", "wall loop (s)",
                   "member-sim-s per s (sharded)", "member-sim-s per s (loop)", "loop/vmap", "loop/map",
-                  "loop/sharded", "loop/sharded range", "loop/sharded vmap"], rows, notes)
+                  "loop/sharded", "loop/sharded range", "loop/sharded vmap", "loop/grouped",
+                  "loop/sharded grouped", "loop/sharded grouped range"], rows, notes)
 
 
 if __name__ == "__main__":

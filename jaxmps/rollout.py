@@ -289,8 +289,11 @@ def grouped_runner(run_group, width: int | None):
     """``run(batch)`` over a batch ``[size, ...]``: ``lax.map`` over groups of ``width`` vmapped members.
 
     ``run_group`` maps a ``[width, ...]`` batch (``width=None``: the whole batch at once).
-    Member ``i`` of the group ``g`` is batch member ``i * groups + g``, so a batch sharded in
-    contiguous blocks over the devices keeps each group's members spread over all of them.
+    Group ``g`` holds the contiguous members ``g * width ... (g + 1) * width - 1``: a sweep
+    orders its members by their parameters, so a lockstep group holds neighbouring parameter
+    sets, whose CG counts and neighbour rebuilds differ least (on 2 CPU host devices, groups of
+    2 members of a sweep over nu = 1e-6..1e-2 ran at 1.1-1.4x a serial loop; the same batch
+    with each device's block in one lockstep group at 0.9-1.5x, ``benchmarks/sweep_throughput.py``).
     """
 
     def run(batch):
@@ -300,10 +303,10 @@ def grouped_runner(run_group, width: int | None):
         groups = size // width
 
         def to_groups(x):
-            return jnp.swapaxes(x.reshape((width, groups) + x.shape[1:]), 0, 1)
+            return x.reshape((groups, width) + x.shape[1:])
 
         def from_groups(x):
-            return jnp.swapaxes(x, 0, 1).reshape((size,) + x.shape[2:])
+            return x.reshape((size,) + x.shape[2:])
 
         out = jax.lax.map(run_group, jax.tree.map(to_groups, batch))
         return jax.tree.map(from_groups, out)

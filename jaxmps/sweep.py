@@ -245,7 +245,10 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
             done = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
     key = lambda m: tuple(round(float(m[n]), 12) for n in names)  # noqa: E731
     finished = {key(d) for d in done}
-    todo = [m for m in members if key(m) not in finished]
+    # in parameter order, so that a batch's lockstep groups (and each device's block) hold
+    # neighbouring parameter sets: they take the most similar CG counts and neighbour rebuilds
+    todo = sorted((m for m in members if key(m) not in finished), key=key)
+    grid_order = {key(m): i for i, m in enumerate(members)}
     n_steps = max(1, int(round(t_end / float(scene.params.dt))))
     search = make_neighbor_search(scene.spec)
     # a batch smaller than the devices runs on one: padding it would only slow its members down
@@ -308,6 +311,7 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
                 taken = int(np.asarray(steps[0])[i])
                 values["settled_at_s"] = taken * dt if taken < n_steps else float("nan")
             results.append(dict(member, **values, flags=int(flags[i])))
+        results.sort(key=lambda r: grid_order.get(key(r), len(members)))  # rows in the order they were given
         if out_dir is not None:
             _write(out_dir, grid, results, scene, n_dev, size)
     return results

@@ -86,6 +86,14 @@ def test_sweep_writes_csv_and_resumes_without_rerunning(tmp_path):
     assert len(rows2) == 3 and rows2[:2] == [{k: float(v) for k, v in r.items()} for r in rows]
 
 
+def test_lockstep_groups_are_contiguous_members():
+    """A lockstep group holds neighbouring members (a sweep sorts them by parameter): members 0-1, 2-3, ..."""
+    from jaxmps.rollout import grouped_runner
+
+    seen = grouped_runner(lambda group: group - group.min(), 2)(jax.numpy.arange(8.0))
+    np.testing.assert_array_equal(np.asarray(seen), [0, 1] * 4)
+
+
 def test_vmap_width_must_divide_the_batch():
     with pytest.raises(ValueError, match="vmap_width=3"):
         sweep("dam-break", GRID, t_end=0.01, shard=False, vmap_width=3, **SCENE)
@@ -118,6 +126,9 @@ def test_samples_and_a_choice_of_observables(tmp_path):
     rows = sweep("dam-break", samples, t_end=0.02, observables=["runout_m"], shard=False, out_dir=tmp_path, **SCENE)
     grid_rows = sweep("dam-break", {"nu": [1e-6, 2e-3]}, t_end=0.02, shard=False, **SCENE)
     assert [set(r) for r in rows] == [{"nu", "runout_m", "flags"}] * 2
+    # run in parameter order (lockstep groups of neighbours), reported in the order given
+    assert [r["nu"] for r in rows] == [2e-3, 1e-6]
+    assert [float(line.split(",")[0]) for line in (tmp_path / "sweep.csv").read_text().splitlines()[1:]] == [2e-3, 1e-6]
     by_nu = {r["nu"]: r for r in grid_rows}
     for r in rows:
         assert r["runout_m"] == pytest.approx(by_nu[r["nu"]]["runout_m"], rel=1e-6)
