@@ -292,8 +292,8 @@ def grouped_runner(run_group, width: int | None):
     Group ``g`` holds the contiguous members ``g * width ... (g + 1) * width - 1``: a sweep
     orders its members by their parameters, so a lockstep group holds neighbouring parameter
     sets, whose CG counts and neighbour rebuilds differ least (on 2 CPU host devices, groups of
-    2 members of a sweep over nu = 1e-6..1e-2 ran at 1.1-1.4x a serial loop; the same batch
-    with each device's block in one lockstep group at 0.9-1.5x, ``benchmarks/sweep_throughput.py``).
+    2 members of a sweep over nu = 1e-6..1e-2 ran at 1.09-1.58x a serial loop for 2-32 members;
+    each device's block in one lockstep group at 0.85-1.59x, ``benchmarks/sweep_throughput.py``).
     """
 
     def run(batch):

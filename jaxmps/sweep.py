@@ -25,7 +25,9 @@ A CPU is one JAX device unless told otherwise: ``jaxmps sweep`` starts JAX with
 one host device per usable core (``--host-devices``); from Python, set
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` in the environment before
 importing jaxmps (importing jax-md starts the JAX backend). On 2 cores that runs a sweep at
-1.1-1.7x a serial loop's throughput (``benchmarks/sweep_throughput.py``).
+1.5-1.7x a serial loop's throughput, and vmapped in lockstep groups of 2 per device
+(``vmap_width=4``) at 1.1-1.6x (``benchmarks/sweep_throughput.py``). Members run in
+parameter order, so a lockstep group holds neighbouring parameter sets.
 """
 
 from __future__ import annotations
