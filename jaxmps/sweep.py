@@ -7,7 +7,9 @@ sets the number of steps) can vary within a sweep: they are stacked into a
 batch axis and the rollout is ``vmap``-ped over it, so the whole batch runs as
 one compiled program. The batch axis is sharded over every available device
 with a ``jax.sharding`` mesh, so the same call uses one CPU, several GPUs, or a
-multi-host setup (after ``jax.distributed.initialize``) without code changes.
+multi-host setup (every process making the same call after ``jax.distributed.initialize``;
+results are all-gathered, so each process returns every member, and process 0 writes the
+files) without code changes.
 
 Members share one neighbour-list capacity; when any member overflows, the list
 is reallocated larger for the whole batch and the batch is re-run. By default
@@ -152,6 +154,19 @@ def compiled_bytes(compiled) -> int | None:
     return int(m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes)
 
 
+def fetch(tree):
+    """Host numpy copies of a pytree of arrays, on every process.
+
+    With several processes (``jax.distributed``) an output sharded over the batch lies partly on
+    other hosts' devices: it is all-gathered first, so every process sees every member.
+    """
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        tree = multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree.map(np.asarray, tree)
+
+
 def _batched_params(base: Params, members: list[dict]) -> Params:
     fields = {}
     for f in dataclasses.fields(Params):
@@ -280,7 +295,9 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
             runner = sharded_batch_runner(scene.spec, search, n_steps, scene.state, nbrs, width, mesh, settle)
         return jax.jit(runner).lower(params).compile()
 
-    extra, run, free = 8, None, available_bytes_per_device(jax.devices()[:n_dev])
+    # this process's own devices: another host's cannot be asked (the batch is split evenly anyway)
+    local = [d for d in jax.devices()[:n_dev] if d.process_index == jax.process_index()] or jax.local_devices()
+    extra, run, free = 8, None, available_bytes_per_device(local)
     results = list(done)
     while todo:
         batch = todo[:size]
@@ -297,24 +314,23 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
                     width -= n_dev
                 run = None
                 continue
-        final, flags, *steps = run(params)
-        flags = np.asarray(flags)
+        final, flags, *steps = fetch(run(params))
         if np.any(flags & NEIGHBOR_OVERFLOW):
             extra += max(8, nbrs.idx.shape[1] // 4)
             run = None  # reallocate larger and re-run this batch
             continue
         todo = todo[len(batch):]
-        pos, vel = np.asarray(final.position), np.asarray(final.velocity)
+        pos, vel = final.position, final.velocity
         for i, member in enumerate(batch):
             values = final_observables(scene, pos[i], vel[i])
             if observables is not None:
                 values = {o: values[o] for o in observables}
             if settle is not None:
-                taken = int(np.asarray(steps[0])[i])
+                taken = int(steps[0][i])
                 values["settled_at_s"] = taken * dt if taken < n_steps else float("nan")
             results.append(dict(member, **values, flags=int(flags[i])))
         results.sort(key=lambda r: grid_order.get(key(r), len(members)))  # rows in the order they were given
-        if out_dir is not None:
+        if out_dir is not None and jax.process_index() == 0:  # one writer when several processes run the sweep
             _write(out_dir, grid, results, scene, n_dev, size)
     return results
 

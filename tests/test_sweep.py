@@ -54,6 +54,48 @@ def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
                 assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
 
 
+MULTI_PROCESS = """
+import json, sys
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU collectives across processes
+jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
+from jaxmps.sweep import sweep
+assert jax.process_count() == 2 and len(jax.devices()) == 2 and len(jax.local_devices()) == 1
+rows = sweep("dam-break", {grid!r}, t_end=0.04, out_dir=sys.argv[3], **{scene!r})
+print("ROWS " + json.dumps(rows))
+"""
+
+
+def test_two_processes_through_jax_distributed_equal_one(tmp_path):
+    """A multi-host sweep as two processes on this machine (``jax.distributed``, one CPU device each): the
+    same call, every process gets every member's result, and only the first writes the files."""
+    import socket
+
+    import h5py
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    code = MULTI_PROCESS.format(grid=GRID, scene=SCENE)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    procs = [subprocess.Popen([sys.executable, "-c", code, address, str(i), str(tmp_path / f"out{i}")],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    by_process = [json.loads(next(line for line in out.splitlines() if line.startswith("ROWS "))[5:])
+                  for out, _ in outs]
+    plain = sweep("dam-break", GRID, t_end=0.04, shard=False, **SCENE)
+    for rows in by_process:
+        assert len(rows) == len(plain)
+        for a, b in zip(rows, plain):
+            for key in b:
+                assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+    with h5py.File(tmp_path / "out0" / "sweep.h5") as f:
+        assert int(f.attrs["devices"]) == 2 and len(f["nu"]) == len(GRID["nu"])
+    assert not (tmp_path / "out1").exists()
+
+
 def test_sweep_command_starts_one_host_device_per_core(tmp_path):
     """``jaxmps sweep`` as typed re-starts JAX with a CPU device per usable core (the count is read when
     JAX starts); ``--host-devices 1`` keeps one."""
