@@ -41,6 +41,8 @@ CONFIGS = {
                                                                hard_core_sweeps=10, static_friction_ratio=1.1),
     "pairwise-hard-core-column-load-contacts-static-1.2": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5,
                                                                hard_core_sweeps=10, static_friction_ratio=1.2),
+    "pairwise-hard-core-column-load-contacts-static-1.3": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5,
+                                                               hard_core_sweeps=10, static_friction_ratio=1.3),
     "pairwise-hard-core-column-load-contacts-120-sweeps": dict(HARD_CORE, friction_sweeps=120, c_w=1.0, c_x=0.5,
                                                                hard_core_sweeps=10),
 }
@@ -114,7 +116,7 @@ def main():
              f"(max speed < 1 mm/s for 0.1 s) or {args.settle_limit:g} s, then held 1 s (frames every 0.05 s). "
              "'pairwise-hard-core': friction_stage=pairwise, hard_core_ratio=0.9, gradient_correction=False "
              "(30 friction sweeps, the default count); '-column-load': c_w=1, c_x=0.5 (the strip one column wide, its load "
-             "counted whole), 60 sweeps; '-contacts': hard_core_sweeps=10; '-static-1.1' / '-static-1.2': static_friction_ratio=1.1 / 1.2. 'perturbed': moving particles displaced by up to 0.05 l0 (seed 5).")
+             "counted whole), 60 sweeps; '-contacts': hard_core_sweeps=10; '-static-1.1' / '-static-1.2' / '-static-1.3': static_friction_ratio=1.1 / 1.2 / 1.3. 'perturbed': moving particles displaced by up to 0.05 l0 (seed 5).")
     write(args.name, dict(rows=rows), header, table, notes)
 
 
