@@ -36,6 +36,16 @@ def test_vmapped_sweep_equals_a_serial_loop(vmap_width):
     assert len({round(r["max_speed_final"], 6) for r in rows}) == len(rows)
 
 
+def assert_equal_one_device_sweep(sweeps):
+    """Each of ``sweeps`` (lists of rows of GRID to t = 0.04 s) equals the sweep on one device."""
+    plain = sweep("dam-break", GRID, t_end=0.04, shard=False, **SCENE)
+    for rows in sweeps:
+        assert len(rows) == len(plain)
+        for a, b in zip(rows, plain):
+            for key in b:
+                assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+
+
 def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
     """Each device runs its block of the batch: one member at a time (the CPU default) or its whole block
     vmapped (``vmap_width=None``, what a GPU runs)."""
@@ -46,12 +56,7 @@ def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     by_width = json.loads(out.stdout.strip().splitlines()[-1])
-    plain = sweep("dam-break", GRID, t_end=0.04, shard=False, **SCENE)
-    for sharded in by_width:
-        assert len(sharded) == len(plain)
-        for a, b in zip(sharded, plain):
-            for key in b:
-                assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+    assert_equal_one_device_sweep(by_width)
 
 
 MULTI_PROCESS = """
@@ -85,12 +90,7 @@ def test_two_processes_through_jax_distributed_equal_one(tmp_path):
         assert p.returncode == 0, err[-2000:]
     by_process = [json.loads(next(line for line in out.splitlines() if line.startswith("ROWS "))[5:])
                   for out, _ in outs]
-    plain = sweep("dam-break", GRID, t_end=0.04, shard=False, **SCENE)
-    for rows in by_process:
-        assert len(rows) == len(plain)
-        for a, b in zip(rows, plain):
-            for key in b:
-                assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), key
+    assert_equal_one_device_sweep(by_process)
     with h5py.File(tmp_path / "out0" / "sweep.h5") as f:
         assert int(f.attrs["devices"]) == 2 and len(f["nu"]) == len(GRID["nu"])
     assert not (tmp_path / "out1").exists()
