@@ -187,17 +187,23 @@ def held_piles(settled_heap):
     heap can have been quiet for a single frame). Which particle moves last is chaotic, so one
     trajectory would pass or fail by luck; every run is checked.
     """
+    base, _ = settled_heap
+    return _settle_and_hold(base, settle_limit=4.0)
+
+
+def _settle_and_hold(base, settle_limit):
+    """Lattice start and three perturbed starts, each run until settled (or ``settle_limit`` s), then held 1 s."""
     import dataclasses
 
     from jaxmps.calibrate import perturbed_positions
 
-    base, _ = settled_heap
     solid = np.asarray(base.state.kind) == jaxmps.SOLID
     starts = [base.state.position, *perturbed_positions(base, 3, 0.05, seed=5)]
     runs = []
     for start in starts:
         scene = dataclasses.replace(base, state=base.state.replace(position=start))
-        settled = simulate(scene, t_end=4.0, frame_dt=0.05, progress=False, stop_when=ob.settled_stop(1e-3, 0.1))
+        settled = simulate(scene, t_end=settle_limit, frame_dt=0.05, progress=False,
+                           stop_when=ob.settled_stop(1e-3, 0.1))
         held = simulate(dataclasses.replace(scene, state=settled.state), t_end=1.0, frame_dt=0.05, progress=False,
                         keep_frames=True)
         runs.append(dict(settled=settled.stopped_early, settle_time=float(settled.times[-1]),
@@ -206,6 +212,31 @@ def held_piles(settled_heap):
                          start=np.asarray(settled.state.position)[solid],
                          position=held.frames["position"][:, solid]))
     return runs
+
+
+# pairwise Coulomb contacts + hard core + one column's load + contacts solved together, with static friction
+# 1.3 times kinetic: the configuration whose deposits come near tan(theta) = mu (docs/model.md)
+COULOMB_HEAP = dict(friction_stage="pairwise", hard_core_ratio=0.9, gradient_correction=False, c_w=1.0, c_x=0.5,
+                    friction_sweeps=60, hard_core_sweeps=10, static_friction_ratio=1.3)
+
+
+def test_coulomb_configuration_piles_hold_without_creep():
+    """The same four heaps in the near-Coulomb configuration: every one settles (by 6 s) and then moves at
+    less than 1 mm/s over a further 1 s, and no particle crosses the first wall layer (measured in
+    ``benchmarks/heap_creep.py``: settled at 4.45, 3.46, 5.43 and 2.96 s, then 0.59, 0.59, 0.57 and
+    0.54 mm/s; with static friction equal to kinetic the same four settled at 4.9-9.9 s and then moved at
+    0.77-1.15 mm/s, two above 1 mm/s, ``results/heap_creep_column_load_contacts_settle_10s.md``)."""
+    base = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
+                              **COULOMB_HEAP)
+    runs = _settle_and_hold(base, settle_limit=6.0)
+    times = [run["settle_time"] for run in runs]
+    assert all(run["settled"] for run in runs), f"runs stopped at {times} s without settling"
+    top = [float(run["max_speed"].max()) for run in runs]
+    assert max(top) < 1e-3, f"max speeds {top} m/s after settling at {times} s"
+    h = 0.5 * HEAP_L0
+    for run in runs:
+        x = run["position"].reshape(-1, 2)
+        assert np.all(x[:, 1] > -h) and np.all((x[:, 0] > -h) & (x[:, 0] < 0.8 + h))
 
 
 def test_settled_piles_hold_and_nothing_tunnels(held_piles):
