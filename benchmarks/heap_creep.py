@@ -27,24 +27,20 @@ from jaxmps.rollout import simulate
 from common import write
 
 HARD_CORE = dict(friction_stage="pairwise", hard_core_ratio=0.9, gradient_correction=False)
+# the stacking weight as the load on one column's horizontal plane: a one-column strip, counted whole
+COLUMN_LOAD = dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5)
+# ... with the hard-core contacts solved together (no overshoot where a grain has several)
+CONTACTS = dict(COLUMN_LOAD, hard_core_sweeps=10)
 CONFIGS = {
     "default": {},
     "pairwise-hard-core": HARD_CORE,
     "pairwise-hard-core-300-sweeps": dict(HARD_CORE, friction_sweeps=300),
-    # the stacking weight as the load on one column's horizontal plane: a one-column strip, counted whole
-    "pairwise-hard-core-column-load": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5),
-    # ... with the hard-core contacts solved together (no overshoot where a grain has several)
-    "pairwise-hard-core-column-load-contacts": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5,
-                                                    hard_core_sweeps=10),
-    # ... with static friction 10 % above kinetic on contacts at rest
-    "pairwise-hard-core-column-load-contacts-static-1.1": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5,
-                                                               hard_core_sweeps=10, static_friction_ratio=1.1),
-    "pairwise-hard-core-column-load-contacts-static-1.2": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5,
-                                                               hard_core_sweeps=10, static_friction_ratio=1.2),
-    "pairwise-hard-core-column-load-contacts-static-1.3": dict(HARD_CORE, friction_sweeps=60, c_w=1.0, c_x=0.5,
-                                                               hard_core_sweeps=10, static_friction_ratio=1.3),
-    "pairwise-hard-core-column-load-contacts-120-sweeps": dict(HARD_CORE, friction_sweeps=120, c_w=1.0, c_x=0.5,
-                                                               hard_core_sweeps=10),
+    "pairwise-hard-core-column-load": COLUMN_LOAD,
+    "pairwise-hard-core-column-load-contacts": CONTACTS,
+    "pairwise-hard-core-column-load-contacts-120-sweeps": dict(CONTACTS, friction_sweeps=120),
+    # ... with static friction above kinetic on contacts at rest
+    **{f"pairwise-hard-core-column-load-contacts-static-{r}": dict(CONTACTS, static_friction_ratio=r)
+       for r in (1.1, 1.2, 1.3)},
 }
 
 
