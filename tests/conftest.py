@@ -1,6 +1,16 @@
 import os
+from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Many tests compile the same step graph (same scene, same sizes) from fresh closures, and most of a
+# small test's time is XLA compiling it. JAX's persistent compilation cache, keyed by the optimised
+# graph, the compile options and the JAX version, hands a compiled executable to every later test,
+# xdist worker and subprocess that builds the same graph; it changes no result. A cold cache is
+# filled in the first run (CI's clean checkout); later local runs start warm. Set
+# JAX_COMPILATION_CACHE_DIR to move it, or to an empty string to switch it off.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import jax
 import numpy as np
