@@ -370,9 +370,32 @@ def _cmd_scenes(args) -> int:
     return 0
 
 
+def use_compilation_cache() -> str:
+    """Points JAX's persistent compilation cache at ``$XDG_CACHE_HOME/jaxmps/jax-compilation`` (default
+    ``~/.cache/...``) unless ``JAX_COMPILATION_CACHE_DIR`` is set (an empty value switches it off).
+
+    A command's compile time (tens of seconds for a scene's rollout) is then paid once per scene, size and
+    option set: a second run of the same command loads the compiled executables. The cache is keyed by
+    the optimised graph, the compile options and the JAX version, so it never changes a result. The
+    variable is set in the environment too, so a sweep that re-starts itself with more host devices
+    shares it. Returns the folder ('' when off).
+    """
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(base, "jaxmps", "jax-compilation")
+    folder = os.environ["JAX_COMPILATION_CACHE_DIR"]
+    if folder:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", folder)
+    return folder
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command != "scenes":
+        use_compilation_cache()
     # the command line as typed (a console script or python -m): a sweep may re-start with more host devices
     args.argv = sys.argv[1:] if argv is None else None
     try:
