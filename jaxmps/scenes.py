@@ -305,6 +305,7 @@ def scene_options(name: str) -> dict[str, Any]:
     for f in dataclasses.fields(SolverSpec):
         if f.name not in ("dim", "l0", "domain_lo", "domain_hi", "n_dummy"):
             opts.setdefault(f.name, f.default)
+    opts["granular_model"] = "paper"
     return opts
 
 
@@ -361,13 +362,39 @@ def adaptive_stepping(scene: Scene, courant: float = ADAPTIVE_COURANT,
     return capped, dict(adaptive_courant=courant, max_dt_halvings=max_dt_halvings)
 
 
+GRANULAR_MODELS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "coulomb": dict(friction_stage="pairwise", hard_core_ratio=0.9, gradient_correction=False, c_w=1.0, c_x=0.5,
+                    friction_sweeps=60, hard_core_sweeps=10, static_friction_ratio=1.3),
+}
+"""Option sets that ``granular_model`` names (docs/model.md, *Granular friction*).
+
+``"paper"`` (default): the paper's friction with the stacking weight, ``C_w = 0.65``, under the implicit
+static-friction condition. Its piles come to rest, but its deposits lie far below tan θ = μ.
+``"coulomb"`` (beyond the paper): friction between contact pairs (``friction_stage="pairwise"``, 60
+sweeps), a hard core at 0.9 l0 solved with the contacts (10 sweeps), no gradient correction, one
+column's load as the normal force (``C_w = 1``, ``C_x = 0.5``) and static friction 1.3 times kinetic.
+Its deposits come near tan θ = μ (18.5°, 34.0°, 42.1° at μ = 0.4, 0.6, 0.8 at the paper's spacing), and
+its settled heaps move below 1 mm/s. A step costs about twice the paper model's.
+"""
+
+
 def build_scene(name: str, dtype=None, **options) -> Scene:
     """Builds scene ``name`` with ``options`` routed to the scene, the parameters or the spec.
+
+    ``granular_model`` (``"paper"`` or ``"coulomb"``, see :data:`GRANULAR_MODELS`) sets a group of
+    friction options at once; an option given explicitly overrides the group's value.
 
     Raises:
         ValueError: for an unknown scene or option name (with suggestions), or a bad value.
     """
     fn = _scene_fn(name)
+    model = options.pop("granular_model", "paper")
+    if model not in GRANULAR_MODELS:
+        raise ValueError(f"granular_model={model!r}: choose one of {sorted(GRANULAR_MODELS)} ('paper': the paper's "
+                         f"friction, the default; 'coulomb': pairwise Coulomb contacts with a hard core)."
+                         f"{_suggest(str(model), list(GRANULAR_MODELS))}")
+    options = {**GRANULAR_MODELS[model], **options}
     scene_args = set(inspect.signature(fn).parameters) - {"spec_options", "param_options", "dtype"}
     param_names = {f.name for f in dataclasses.fields(Params)} - {"dt", "nu"}
     spec_names = {f.name for f in dataclasses.fields(SolverSpec)} - {"dim", "l0", "domain_lo", "domain_hi", "n_dummy"}
@@ -383,4 +410,5 @@ def build_scene(name: str, dtype=None, **options) -> Scene:
             known = sorted(scene_args | param_names | spec_names)
             raise ValueError(f"unknown option {key!r} for scene {name!r}.{_suggest(key, known)} "
                              f"Known options: {', '.join(known)}")
-    return fn(**kwargs, spec_options=spec_options, param_options=param_options, dtype=dtype)
+    scene = fn(**kwargs, spec_options=spec_options, param_options=param_options, dtype=dtype)
+    return dataclasses.replace(scene, info=dict(scene.info, granular_model=model))

@@ -214,10 +214,32 @@ def _settle_and_hold(base, settle_limit):
     return runs
 
 
-# pairwise Coulomb contacts + hard core + one column's load + contacts solved together, with static friction
-# 1.3 times kinetic: the configuration whose deposits come near tan(theta) = mu (docs/model.md)
+# granular_model="coulomb" written out: pairwise Coulomb contacts + hard core + one column's load + contacts
+# solved together, with static friction 1.3 times kinetic: the deposits come near tan(theta) = mu (docs/model.md)
 COULOMB_HEAP = dict(friction_stage="pairwise", hard_core_ratio=0.9, gradient_correction=False, c_w=1.0, c_x=0.5,
                     friction_sweeps=60, hard_core_sweeps=10, static_friction_ratio=1.3)
+
+
+def test_granular_model_coulomb_is_the_near_coulomb_option_set():
+    """``granular_model="coulomb"`` builds the same spec and parameters as its options written out, an
+    option given explicitly overrides the set's value, the default is the paper's model, and a misspelt
+    name is an error that suggests the right one."""
+    geometry = dict(l0=0.02, width=0.1, height=0.1, floor_length=0.4)
+    named = jaxmps.build_scene("repose", granular_model="coulomb", **geometry)
+    written = jaxmps.build_scene("repose", **COULOMB_HEAP, **geometry)
+    assert named.spec == written.spec and named.params.as_dict() == written.params.as_dict()
+    assert named.info["granular_model"] == "coulomb"
+    paper = jaxmps.build_scene("repose", **geometry)
+    assert paper.info["granular_model"] == "paper" and paper.spec.friction_stage == "implicit"
+    assert paper.params.as_dict() != named.params.as_dict()
+    override = jaxmps.build_scene("repose", granular_model="coulomb", static_friction_ratio=1.0, c_w=0.65, **geometry)
+    assert override.spec.static_friction_ratio == 1.0 and float(override.params.c_w) == pytest.approx(0.65)
+    assert override.spec.hard_core_ratio == 0.9
+    with pytest.raises(ValueError, match="granular_model='coulom'.*Did you mean coulomb"):
+        jaxmps.build_scene("repose", granular_model="coulom", **geometry)
+    from jaxmps.cli import parse_sets
+
+    assert parse_sets("dam-break", ["granular_model=coulomb"]) == {"granular_model": "coulomb"}  # --set
 
 
 def test_coulomb_configuration_piles_hold_without_creep():
@@ -227,7 +249,7 @@ def test_coulomb_configuration_piles_hold_without_creep():
     0.54 mm/s; with static friction equal to kinetic the same four settled at 4.9-9.9 s and then moved at
     0.77-1.15 mm/s, two above 1 mm/s, ``results/heap_creep_column_load_contacts_settle_10s.md``)."""
     base = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
-                              **COULOMB_HEAP)
+                              granular_model="coulomb")
     runs = _settle_and_hold(base, settle_limit=6.0)
     times = [run["settle_time"] for run in runs]
     assert all(run["settled"] for run in runs), f"runs stopped at {times} s without settling"
