@@ -113,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "other scene at its fixed dt")
     run.add_argument("--fixed-step", action="store_true",
                      help="step at the scene's fixed dt (Courant 0.2 at sqrt(2 g H)) also where the default is adaptive")
+    run.add_argument("--settle-speed", type=float, default=None, metavar="M_PER_S",
+                     help="stop once every moving particle has been slower than this for 0.1 s (checked after "
+                          "each chunk of frames) instead of running to --t-end, e.g. 1e-3 for a granular pile")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-pictures", action="store_true", help="skip the PNG snapshots")
 
@@ -224,7 +227,7 @@ def _cmd_run(args) -> int:
     try:
         summary = run_and_record(scene, out, args.t_end, args.frame_dt, progress=not args.no_progress,
                                  pictures=not args.no_pictures, resume=args.resume,
-                                 max_dt_halvings=halvings, adaptive_courant=adaptive)
+                                 max_dt_halvings=halvings, adaptive_courant=adaptive, settle_speed=args.settle_speed)
     except FileNotFoundError as e:
         print(f"jaxmps: error: {e}", file=sys.stderr)
         return 2
@@ -235,9 +238,19 @@ def _cmd_run(args) -> int:
     wps = summary.get("wall_per_simulated_second")
     print(f"jaxmps: {summary['steps']} steps in {summary['wall_time_s']:.1f} s (+{summary['compile_time_s']:.1f} s "
           f"first chunk incl. compile)" + (f", {wps:.1f} s per simulated second" if wps else ""))
-    front = summary.get("observables", {}).get("surge_front")
+    if summary.get("stopped_settled"):
+        print(f"jaxmps: settled (every particle slower than {args.settle_speed:g} m/s for 0.1 s); stopped at "
+              f"t = {summary['t_reached']:.3f} s")
+    observables = summary.get("observables", {})
+    front = observables.get("surge_front")
     if front:
         print(f"jaxmps: surge front vs Koshizuka & Oka MPS: mean |dZ| = {front['vs_koshizuka_oka_mps']['mean_abs']:.3f} L")
+    if "runout_m" in observables:
+        angle = observables["repose_angle_deg"]
+        settle = observables["settle_time_s"]
+        print(f"jaxmps: angle of repose {'-' if angle is None else f'{angle:.2f} deg'}, run-out "
+              f"{observables['runout_m']:.3f} m, height at the back wall {observables['final_height_m']:.3f} m, "
+              + ("not settled" if settle is None else f"settled at {settle:.2f} s"))
     print(f"jaxmps: wrote {out}/trajectory.h5, trajectory.xdmf, summary.json and pictures")
     return 0
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import observables as obs
 from .rollout import SimulationError, simulate
-from .state import KIND_NAMES
+from .state import KIND_NAMES, SOLID
 
 
 def scene_observables(scene, times, frames) -> dict:
@@ -35,10 +35,14 @@ def scene_observables(scene, times, frames) -> dict:
     moving = obs.moving_mask(kind)
     speed = np.linalg.norm(vel[:, moving], axis=-1)
     out["max_speed_final"] = float(speed[-1].max())
-    if scene.name == "dam-break":
+    if scene.spec.has_solid:
+        out.update(granular_observables(scene, times, frames))
+    if scene.name == "dam-break" and not scene.spec.has_solid:
+        # Koshizuka & Oka's surge-front curve is the fluid's; a solid column's front is its run-out
         width = scene.info["column_width"]
         rep = obs.dam_break_report(times, pos, kind, l0, width, g, tank_width=scene.info["tank_size"][0])
         out["surge_front"] = rep
+    if scene.name == "dam-break":
         out["surge_front_final_m"] = float(obs.surge_front(pos[-1], kind, l0))
         out["column_height_final_m"] = float(obs.column_height(pos[-1], kind, l0))
     if scene.name == "hydrostatic":
@@ -58,6 +62,59 @@ def scene_observables(scene, times, frames) -> dict:
         inside = np.all(p[:, :-1] >= 0, axis=1) & np.all(p[:, :-1] <= np.asarray(tank[:-1]), axis=1) & (p[:, -1] >= 0)
         out["particles_outside_tank_final"] = int((~inside).sum())
     return out
+
+
+SETTLE_SPEED = 1e-3
+"""RMS speed (m/s) below which a granular run counts as settled in ``summary.json`` (``settle_time_s``)."""
+SETTLE_WINDOW = 0.1
+"""How long (s) it must stay below it."""
+
+
+def granular_observables(scene, times, frames) -> dict:
+    """The granular observables of a run with solids, named as in :mod:`jaxmps.calibrate` and sweeps.
+
+    ``repose_angle_deg`` (the robust fit, :func:`jaxmps.observables.repose_angle_deg`; ``None`` where
+    no flank has three surface bins in the band) with the fitted ``repose_flanks``, ``runout_m``,
+    ``final_height_m`` (at the back wall) of the last frame, and ``settle_time_s``: the first frame
+    time from which the solids' kinetic energy stays below that of every solid moving at
+    :data:`SETTLE_SPEED` for :data:`SETTLE_WINDOW` (``None`` if the run never settled).
+    """
+    kind = np.asarray(scene.state.kind)
+    l0 = scene.spec.l0
+    final = np.asarray(frames["position"][-1])
+    fits = obs.repose_fit(final, kind, l0)
+    angle = obs.repose_angle_deg(final, kind, l0)
+    solid = kind == SOLID
+    mass = float(scene.params.rho) * l0**scene.spec.dim
+    kinetic = 0.5 * mass * np.sum(np.asarray(frames["velocity"])[:, solid] ** 2, axis=(1, 2))
+    settled = obs.settle_time_s(times, kinetic, 0.5 * mass * int(solid.sum()) * SETTLE_SPEED**2, SETTLE_WINDOW)
+    return dict(
+        repose_angle_deg=angle if math.isfinite(angle) else None,
+        repose_flanks=[dict(side=f["side"], angle_deg=f["angle_deg"], x_range=list(f["x_range"])) for f in fits],
+        runout_m=float(obs.runout_m(final, kind, l0)),
+        final_height_m=float(obs.final_height_m(final, kind, l0)),
+        settle_time_s=settled if math.isfinite(settled) else None,
+        settle_rule=f"solid kinetic energy below all solids at {SETTLE_SPEED:g} m/s for {SETTLE_WINDOW:g} s",
+    )
+
+
+def pile_figure(path, scene, position, time_s: float):
+    """The final deposit of a run with solids with its fitted flanks drawn on it → PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plot import pile
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fits = pile(ax, np.asarray(position), np.asarray(scene.state.kind), scene.spec.l0)
+    angles = ", ".join(f"{f['side']} {f['angle_deg']:.1f}°" for f in fits) or "no flank to fit"
+    ax.set_title(f"{scene.name} at t = {time_s:.2f} s: angle of repose {angles}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
 
 
 def front_figure(path, report: dict):
@@ -93,7 +150,7 @@ def machine_info() -> dict:
 def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float | None = None, *,
                    progress: bool = True, pictures: bool = True, frames_per_chunk: int = 10,
                    resume: bool = False, checkpoints: bool = True, max_dt_halvings: int = 0,
-                   adaptive_courant: float | None = None) -> dict:
+                   adaptive_courant: float | None = None, settle_speed: float | None = None) -> dict:
     """Runs ``scene`` and writes ``trajectory.h5``, ``trajectory.xdmf``, ``summary.json`` and PNGs into ``out_dir``.
 
     A run that fails halfway keeps every good frame on disk and writes a summary whose
@@ -104,7 +161,10 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
     (with ``max_dt_halvings``, only where the run was at the scene's time step when it
     stopped: a resume starts at that step; an ``adaptive_courant`` step, chosen from the
     state at each frame, resumes as it ran). ``max_dt_halvings``, ``adaptive_courant``:
-    see :func:`jaxmps.rollout.simulate`.
+    see :func:`jaxmps.rollout.simulate`. ``settle_speed`` (m/s): stop once every moving
+    particle has been slower than this for 0.1 s (:func:`jaxmps.observables.settled_stop`,
+    checked after each chunk of frames) instead of running to ``t_end``; the summary then
+    says ``stopped_settled`` and the time.
 
     Returns:
         The summary dict (also in ``summary.json``).
@@ -113,6 +173,9 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
     from .io import TrajectoryWriter, read_trajectory, write_json_atomic
     from .neighbors import make_neighbor_search
 
+    if settle_speed is not None and not (math.isfinite(settle_speed) and settle_speed > 0):
+        raise ValueError(f"settle_speed={settle_speed!r} m/s: give a positive speed below which the run counts as "
+                         f"settled, e.g. 1e-3")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_end = float(scene.info.get("default_t_end", 1.0) if t_end is None else t_end)
@@ -151,7 +214,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
             result = simulate(scene, t_end, frame_dt, writer=writer, progress=progress,
                               frames_per_chunk=frames_per_chunk, start_carry=start_carry, start_frame=start_frame,
                               on_chunk=on_chunk, max_dt_halvings=max_dt_halvings,
-                              adaptive_courant=adaptive_courant)
+                              adaptive_courant=adaptive_courant,
+                              stop_when=None if settle_speed is None else obs.settled_stop(settle_speed, 0.1))
         except SimulationError as e:
             error, result = e, e.result
     if resume and result is not None:
@@ -166,6 +230,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
             steps=result.n_steps, frames=int(len(result.times)), wall_time_s=result.wall_time,
             compile_time_s=result.compile_time, neighbor_reallocations=result.reallocations,
             timed_steps=result.timed_steps, dt_halvings=result.dt_halvings,
+            stopped_settled=bool(result.stopped_early), settle_speed=settle_speed,
+            t_reached=float(result.times[-1]) if len(result.times) else None,
             wall_per_simulated_second=result.wall_time / result.timed_time if result.timed_time else None,
             diagnostics=dict(
                 cg_iterations_mean=float(np.mean(d["cg_iterations_mean"])) if len(result.times) else None,
@@ -189,6 +255,8 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         plot.plot_run(out, animation=False)
         if scene.name == "dam-break" and "surge_front" in summary.get("observables", {}):
             front_figure(out / "front.png", summary["observables"]["surge_front"])
+        if scene.spec.has_solid and scene.spec.dim == 2:
+            pile_figure(out / "pile.png", scene, result.frames["position"][-1], float(result.times[-1]))
     if error:
         raise error
     return summary
