@@ -12,8 +12,9 @@
    parameters past that check.
 3. Perturbed-lattice start: still water with every fluid particle moved by up to +-0.1 l0.
 4. A settled granular pile held for 10 s: a pre-formed 20 deg heap at mu = 0.8 (which holds it), its
-   creep speed over the last 5 s and the largest displacement, for the default and the pairwise solve,
-   and for the pairwise solve with the hard core, the column load and the contacts solved together.
+   creep speed over the last 5 s and the largest displacement, graded for the two granular models
+   (``granular_model`` "paper", the default, and "coulomb"), and as figures for the plain pairwise
+   solve, the coulomb model's friction without its hard core, column load and static friction.
 5. High impact: the dam break hitting the far wall, continued to 3 s: the largest pressure and the
    particles that leave the tank, stepped as ``jaxmps run dam-break`` steps it (adaptively, Courant
    0.3 under the Courant-0.3 cap); the fixed Courant-0.2 step's run is a figure row.
@@ -87,20 +88,19 @@ def courant_sweep(l0, courants, sources, t_end, courant_max=None):
     return out
 
 
-# the pile's solves: friction_stage and options (the last: pairwise + hard core, the stacking weight as one
-# column's load, the contacts solved together; docs/model.md, *The hard core of grains*)
+# the pile's solves: scene options, and whether the rows are graded (the two granular models) or figures
+# (plain pairwise friction: one part of the coulomb model, docs/model.md, *The hard core of grains*)
 PILE_SOLVES = {
-    "implicit": dict(friction_stage="implicit"),
-    "pairwise": dict(friction_stage="pairwise"),
-    "pairwise-hard-core-column-load": dict(friction_stage="pairwise", hard_core_ratio=0.9, gradient_correction=False,
-                                           c_w=1.0, c_x=0.5, friction_sweeps=60, hard_core_sweeps=10),
+    "implicit": (dict(granular_model="paper"), True),
+    "pairwise": (dict(friction_stage="pairwise"), False),
+    "coulomb": (dict(granular_model="coulomb"), True),
 }
 
 
 def pile(l0, hold, solve):
     import jaxmps
 
-    scene = jaxmps.build_scene("slope", l0=l0, slope_deg=20.0, height=0.08, mu=0.8, **PILE_SOLVES[solve])
+    scene = jaxmps.build_scene("slope", l0=l0, slope_deg=20.0, height=0.08, mu=0.8, **PILE_SOLVES[solve][0])
     kind = np.asarray(scene.state.kind)
     result, error = _run(scene, hold, frame_dt=0.05)
     solid = kind == jaxmps.SOLID
@@ -209,14 +209,16 @@ def main():
         print("[4] settled pile", flush=True)
         hold = 2.0 if q else 10.0
         results["pile"] = []
-        for solve in PILE_SOLVES:
+        for solve, (_, graded_solve) in PILE_SOLVES.items():
             p = pile(0.01, hold, solve)
             results["pile"].append(p)
             rows.append([f"4 pile 20 deg, mu 0.8, {solve}: creep speed over the last {hold / 2:g} s (m/s, mean / max)",
-                         f"{p['creep_speed_mean']:.2e} / {p['creep_speed_max']:.2e}", "mean < 1e-3",
-                         p["error"] is None and p["creep_speed_mean"] < 1e-3])
-            rows.append([f"4 pile {solve}: largest displacement / l0 after {hold:g} s",
-                         p["displacement_max_over_l0"], "< 0.5", p["displacement_max_over_l0"] < 0.5])
+                         f"{p['creep_speed_mean']:.2e} / {p['creep_speed_max']:.2e}",
+                         "mean < 1e-3" if graded_solve else "(figure)",
+                         (p["error"] is None and p["creep_speed_mean"] < 1e-3) if graded_solve else ""])
+            rows.append([f"4 pile {solve}: largest displacement / l0 after {hold:g} s", p["displacement_max_over_l0"],
+                         "< 0.5" if graded_solve else "(figure)",
+                         p["displacement_max_over_l0"] < 0.5 if graded_solve else ""])
 
     if 5 in only:
         print("[5] high impact", flush=True)

@@ -407,7 +407,7 @@ def build_scene(name: str, dtype=None, **options) -> Scene:
         elif key in spec_names:
             spec_options[key] = value
         else:
-            known = sorted(scene_args | param_names | spec_names)
+            known = sorted(scene_args | param_names | spec_names | {"granular_model"})
             raise ValueError(f"unknown option {key!r} for scene {name!r}.{_suggest(key, known)} "
                              f"Known options: {', '.join(known)}")
     scene = fn(**kwargs, spec_options=spec_options, param_options=param_options, dtype=dtype)
