@@ -96,8 +96,8 @@ def test_single_step_passes_check_grads(x64, material, names):
 
     values = tuple(jnp.asarray(float(getattr(scene.params, n)), jnp.float64) for n in names)
     # the step does respond to every parameter checked: some velocity moves by > 1 mm/s per unit
-    tangents = [jax.jvp(lambda v, k=k: velocity_after_step(*values[:k], v, *values[k + 1:]),
-                        (values[k],), (jnp.ones((), jnp.float64),))[1] for k in range(len(names))]
+    # (one forward Jacobian, all parameters' tangents in one compiled, vmapped JVP)
+    tangents = jax.jacfwd(velocity_after_step, argnums=tuple(range(len(names))))(*values)
     sizes = [float(jnp.abs(t).max()) for t in tangents]
     assert min(sizes) > 1e-3, dict(zip(names, sizes))
     check_grads(velocity_after_step, values, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-4)
