@@ -75,21 +75,44 @@ def solid_and_fluid_collapse():
 
 
 def test_friction_slows_the_collapse(solid_and_fluid_collapse):
+    """At 0.25 s, while the column collapses (the deposits: the test below)."""
     fluid_runout, fluid_h = solid_and_fluid_collapse["fluid"]
     solid_runout, solid_h = solid_and_fluid_collapse["solid"]
     # Koshizuka & Oka's MPS front, extrapolated to T = t sqrt(2g/L) = 3.5 (L = 0.1 m), is at Z ~ 4.9,
     # i.e. x ~ 0.49 m: the fluid must be past Z = 4 ...
     assert fluid_runout > 0.4
     # ... while friction (mu = 0.4) holds the solid back and keeps more of it at the back wall.
-    assert solid_runout < 0.75 * fluid_runout
-    assert solid_h > fluid_h
-
-
-def test_solid_column_stays_against_the_wall(solid_and_fluid_collapse):
-    fluid_runout, _ = solid_and_fluid_collapse["fluid"]
-    solid_runout, solid_h = solid_and_fluid_collapse["solid"]
     assert solid_runout < 0.5 * fluid_runout
-    assert solid_h > 0.5 * 0.2
+    assert solid_h > fluid_h and solid_h > 0.5 * 0.2
+
+
+def _deposit(granular_model):
+    """The small solid column (0.1 x 0.2 m, l0 = 2 cm, mu = 0.4) after 2 s: height at the back wall,
+    run-out, angle of the free flank, share of the grains still within the column's footprint."""
+    scene = _small("solid", mu=0.4, granular_model=granular_model)
+    r = simulate(scene, t_end=2.0, frame_dt=0.5, progress=False)
+    x, k = np.asarray(r.state.position), np.asarray(scene.state.kind)
+    solid = x[k == jaxmps.SOLID]
+    return dict(height=ob.final_height_m(x, k, 0.02), runout=ob.runout_m(x, k, 0.02),
+                angle=ob.repose_angle_deg(x, k, 0.02), footprint=float(np.mean(solid[:, 0] < 0.1)))
+
+
+@pytest.mark.parametrize("granular_model", [
+    "coulomb",
+    pytest.param("paper", marks=pytest.mark.xfail(strict=True, reason=(
+        "the paper model's column spreads: measured 0.072 m at the back wall, run-out 0.431 m, 7.6 deg, 34 % of "
+        "the grains in the footprint (the same column at the paper's l0 = 5 mm spreads to the far wall; "
+        "docs/model.md, *The paper's Fig. 4*)"))),
+])
+def test_solid_column_deposit_stays_against_the_wall_with_a_slope(granular_model):
+    """The paper's solid dam break, qualitatively, on the settled deposit: the column stays against the
+    back wall (more than half its height there, more than half its grains within its footprint) and
+    sheds on the free side to a slope with a finite angle, well short of the far wall (a fluid reaches
+    it: the test above). Measured with ``granular_model="coulomb"``: 0.178 m, 62 %, run-out 0.231 m,
+    19.9 deg (tan^-1 0.4 = 21.8 deg)."""
+    d = _deposit(granular_model)
+    assert d["height"] > 0.5 * 0.2 and d["footprint"] > 0.5, d
+    assert d["runout"] < 0.3 and 10.0 < d["angle"] < 30.0, d
 
 
 def _synthetic_heap(theta_deg, rng):
