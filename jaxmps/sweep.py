@@ -338,7 +338,7 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
 def _write(out_dir, grid, rows, scene, n_devices: int = 1, batch_size: int | None = None):
     import h5py
 
-    from .io import atomic_file
+    from .io import _dumps, atomic_file
 
     out = Path(out_dir)
     columns = list(rows[0].keys())
@@ -350,6 +350,10 @@ def _write(out_dir, grid, rows, scene, n_devices: int = 1, batch_size: int | Non
         for c in columns:
             f[c] = np.asarray([r[c] for r in rows], float)
         f.attrs["scene"] = scene.name
+        # the scene every member was built from, before its own parameters (as in trajectory.h5)
+        f.attrs["spec"] = _dumps(dataclasses.asdict(scene.spec))
+        f.attrs["params"] = _dumps(scene.params.as_dict())
+        f.attrs["info"] = _dumps(scene.info)
         if isinstance(grid, Mapping):
             f.attrs["grid"] = str({k: list(v) for k, v in grid.items()})
         else:

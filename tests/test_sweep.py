@@ -122,7 +122,11 @@ def test_sweep_writes_csv_and_resumes_without_rerunning(tmp_path):
     rows = sweep("dam-break", grid, t_end=0.02, out_dir=tmp_path, shard=False, **SCENE)
     text = (tmp_path / "sweep.csv").read_text().splitlines()
     assert text[0].startswith("nu,") and "runout_m" in text[0] and len(text) == 3
-    assert (tmp_path / "sweep.h5").stat().st_size > 0
+    import h5py
+
+    with h5py.File(tmp_path / "sweep.h5") as f:  # the scene the members were built from, as in trajectory.h5
+        assert json.loads(f.attrs["spec"])["l0"] == SCENE["l0"] and "nu" in json.loads(f.attrs["params"])
+        assert json.loads(f.attrs["info"])["granular_model"] == "paper"
     bigger = {"nu": [1e-6, 1e-2, 5e-3]}
     rows2 = sweep("dam-break", bigger, t_end=0.02, out_dir=tmp_path, shard=False, **SCENE)
     assert len(rows2) == 3 and rows2[:2] == [{k: float(v) for k, v in r.items()} for r in rows]
