@@ -139,24 +139,28 @@ def test_adaptive_stepping_raises_the_cap_and_leaves_the_scene_as_built():
         adaptive_stepping(scene, dt_cap=0.01)
 
 
-def test_commands_keep_compiled_rollouts_in_a_user_cache(tmp_path):
+def test_commands_keep_compiled_rollouts_in_a_user_cache(tmp_path, monkeypatch):
     """``jaxmps run`` stores its compiled executables under ``$XDG_CACHE_HOME/jaxmps`` unless
     ``JAX_COMPILATION_CACHE_DIR`` is set; an empty value switches the cache off."""
     import os
     import subprocess
     import sys
 
+    import jax
+
+    from jaxmps.cli import use_compilation_cache
+
     command = [sys.executable, "-m", "jaxmps.cli", "run", "hydrostatic", "--l0", "0.02", "--t-end", "0.02",
-               "--no-progress", "--no-pictures", "--set", "width=0.16"]
-    base = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT") and k != "JAX_COMPILATION_CACHE_DIR"}
-    for name, extra in (("default", {}), ("off", {"JAX_COMPILATION_CACHE_DIR": ""})):
-        env = {**base, "XDG_CACHE_HOME": str(tmp_path / name), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-               **extra}
-        run = subprocess.run([*command, "--out", str(tmp_path / f"run-{name}")], capture_output=True, text=True,
-                             env=env, timeout=600)
-        assert run.returncode == 0, run.stderr[-2000:]
-        cached = list((tmp_path / name / "jaxmps" / "jax-compilation").glob("*"))
-        assert (len(cached) > 0) == (name == "default"), cached
+               "--no-progress", "--no-pictures", "--set", "width=0.16", "--out", str(tmp_path / "run")]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT") and k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    run = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert list((tmp_path / "cache" / "jaxmps" / "jax-compilation").glob("*"))
+    # switched off: the folder is '' and JAX's setting is left as it was
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "")
+    assert use_compilation_cache() == "" and jax.config.jax_compilation_cache_dir == before
 
 
 def test_solid_run_reports_granular_observables_and_stops_once_settled(tmp_path, capsys):
