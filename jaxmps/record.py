@@ -83,7 +83,8 @@ def granular_observables(scene, times, frames) -> dict:
     l0 = scene.spec.l0
     final = np.asarray(frames["position"][-1])
     fits = obs.repose_fit(final, kind, l0)
-    angle = obs.repose_angle_deg(final, kind, l0)
+    deposit = obs.deposit_observables(final, kind, l0)
+    angle = deposit["repose_angle_deg"]
     solid = kind == SOLID
     mass = float(scene.params.rho) * l0**scene.spec.dim
     kinetic = 0.5 * mass * np.sum(np.asarray(frames["velocity"])[:, solid] ** 2, axis=(1, 2))
@@ -91,8 +92,8 @@ def granular_observables(scene, times, frames) -> dict:
     return dict(
         repose_angle_deg=angle if math.isfinite(angle) else None,
         repose_flanks=[dict(side=f["side"], angle_deg=f["angle_deg"], x_range=list(f["x_range"])) for f in fits],
-        runout_m=float(obs.runout_m(final, kind, l0)),
-        final_height_m=float(obs.final_height_m(final, kind, l0)),
+        runout_m=deposit["runout_m"],
+        final_height_m=deposit["final_height_m"],
         settle_time_s=settled if math.isfinite(settled) else None,
         settle_rule=f"solid kinetic energy below all solids at {SETTLE_SPEED:g} m/s for {SETTLE_WINDOW:g} s",
     )
