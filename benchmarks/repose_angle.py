@@ -9,7 +9,8 @@ solved pressure) an ensemble of ``--members`` initial conditions (moving particl
 mean and spread of the robust angle (:func:`jaxmps.observables.repose_angle_deg`), against tan θ = μ
 (Glover 1995) and the per-particle force balance (docs/model.md, *Force balance*): the surface row
 holds ``sin θ = μ C_w`` with the stacking weight (``μ / 2`` with the pressure), the row below it
-``sin θ = μ C_w (2 C_x + 1)``.
+``sin θ = μ C_w (2 C_x + 1)`` under the implicit condition and ``sin θ = 2 C_x C_w μ`` with pairwise
+contacts.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", o
         for friction in frictions:
             if any(r["friction"] == friction and r["mu"] == mu for r in rows):
                 continue
-            scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, friction_stage=stage, **options)
+            scene = jaxmps.build_scene(scene_name, mu=mu, friction=friction, friction_stage=stage,
+                                       **{"granular_model": "paper", **options})
             search = make_neighbor_search(scene.spec)
             nbrs = search.allocate(scene.state.position, extra_capacity=16)
             n_steps = int(round(t_end / float(scene.params.dt)))
@@ -64,9 +66,7 @@ def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", o
             angles = [ob.repose_angle_deg(np.asarray(final.position[i]), kind, scene.spec.l0) for i in range(members)]
             speeds = [float(np.abs(np.asarray(final.velocity[i])[ob.moving_mask(kind)]).max()) for i in range(members)]
             runouts = [ob.runout_m(np.asarray(final.position[i]), kind, scene.spec.l0) for i in range(members)]
-            c_w, c_x = float(scene.params.c_w), float(scene.params.c_x)
-            balance = math.degrees(math.asin(min(1.0, mu * c_w * (2 * c_x + 1)))) if friction == "stacking" else \
-                math.degrees(math.atan(mu))
+            balance = bulk_limit_deg(friction, mu, options, stage)
             rows.append(dict(friction=friction, mu=mu, angle_mean=float(np.nanmean(angles)),
                              angle_std=float(np.nanstd(angles)), angles=angles, glover_deg=math.degrees(math.atan(mu)),
                              force_balance_deg=balance, max_speed_final=max(speeds), runout_m=float(np.mean(runouts)),
@@ -75,6 +75,26 @@ def run(scene_name, options, mus, frictions, members, t_end, stage="implicit", o
             if on_row is not None:
                 on_row(rows)
     return rows
+
+
+def _friction_options(options):
+    """``options`` with the values its ``granular_model`` sets filled in (the script's default: the paper's)."""
+    return {**jaxmps.scenes.GRANULAR_MODELS[options.get("granular_model", "paper")], **options}
+
+
+def bulk_limit_deg(friction, mu, options, stage):
+    """The slope the rows below the surface hold (docs/model.md, *Force balance*) → degrees.
+
+    Stacking weight: under the paper's neighbour-mean condition the row below the surface,
+    ``sin θ = μ C_w (2 C_x + 1)``; with pairwise contacts every depth, ``sin θ = 2 C_x C_w μ`` (the
+    contacts carry μ times the whole column load). Pressure: the continuum's ``tan θ = μ``.
+    """
+    if friction != "stacking":
+        return math.degrees(math.atan(mu))
+    options = _friction_options(options)
+    c_w, c_x = float(options.get("c_w", 0.65)), float(options.get("c_x", 1.0))
+    load = 2 * c_x * c_w if stage == "pairwise" else c_w * (2 * c_x + 1)
+    return math.degrees(math.asin(min(1.0, mu * load)))
 
 
 def surface_row_deg(friction, mu, options):
@@ -86,7 +106,7 @@ def surface_row_deg(friction, mu, options):
     """
     if options.get("stacking_includes_self", True) is False:
         return 0.0
-    load = float(options.get("c_w", 0.65)) if friction == "stacking" else 0.5
+    load = float(_friction_options(options).get("c_w", 0.65)) if friction == "stacking" else 0.5
     return math.degrees(math.asin(min(1.0, mu * load)))
 
 
@@ -97,19 +117,21 @@ def report(name_out, config, rows, frictions, expected, machine_info=None):
     options = config["options"]
     table = [[r["friction"], r["mu"], f"{r['angle_mean']:.2f} ± {r['angle_std']:.2f}",
               f"{int(np.sum(np.isfinite(r['angles'])))} of {len(r['angles'])}", r["glover_deg"],
-              surface_row_deg(r["friction"], r["mu"], options), r["force_balance_deg"],
+              surface_row_deg(r["friction"], r["mu"], options), bulk_limit_deg(r["friction"], r["mu"], options,
+                                                                               config["stage"]),
               r["max_speed_final"], r["runout_m"], r["wall_s"]] for r in rows]
     write(name_out, dict(config, rows=rows, complete=complete),
           ["normal force", "μ", "θ (deg, mean ± std)", "members with a flank", "tan θ = μ (deg)",
-           "surface row (deg)", "row below it / Coulomb (deg)",
+           "surface row (deg)", "bulk (deg)",
            "max speed end (m/s)", "run-out (m)", "wall (s)"], table,
           notes=f"Scene {config['scene']} {options}, t = {config['t_end']} s, friction_stage = {config['stage']}, "
                 f"{config['members']} perturbed initial conditions per row. A member without a flank (no 3 surface "
                 f"bins between 20 % and 80 % of the crest height: a flat layer) has no angle; mean and spread are over "
                 f"the others. 'surface row': the steepest slope a surface particle holds on its own load "
-                f"(stacking: sin θ = μ C_w; pressure: sin θ = μ/2, the half particle below its centre); 'row below "
-                f"it / Coulomb': with the stacking weight the next row down (sin θ = μ C_w (2 C_x + 1)), with the "
-                f"pressure the continuum's tan θ = μ (docs/model.md, *Force balance*)."
+                f"(stacking: sin θ = μ C_w; pressure: sin θ = μ/2, the half particle below its centre); 'bulk': with "
+                f"the stacking weight under the implicit condition the next row down (sin θ = μ C_w (2 C_x + 1)), "
+                f"with pairwise contacts every depth (sin θ = 2 C_x C_w μ: they carry μ times the whole column "
+                f"load), with the pressure the continuum's tan θ = μ (docs/model.md, *Force balance*)."
                 + ("" if complete else f" Incomplete: {len(rows)} of {expected} rows so far."),
           machine_info=machine_info)
 
