@@ -43,7 +43,7 @@ def main():
     import jaxmps
     from jaxmps.cli import parse_sets
 
-    heap = dict(HEAP, l0=args.l0, **parse_sets("repose", args.set))
+    heap = {"granular_model": "paper", **dict(HEAP, l0=args.l0, **parse_sets("repose", args.set))}
     name = args.name or ("angle_recovery" if args.l0 == HEAP["l0"] else f"angle_recovery_l0_{args.l0 * 1000:g}mm")
     from jaxmps.calibrate import make_objective
 

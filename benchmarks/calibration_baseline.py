@@ -40,7 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-SMALL = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6)
+SMALL = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6, granular_model="paper")
 T_END, MEMBERS, TOL, SCALE = 0.3, 2, 0.01, 0.01
 HEAP = dict(width=0.08, height=0.16, floor_length=0.8)  # angle_recovery.py's tall column
 MU_TRUE = 0.35
@@ -70,7 +70,7 @@ def angle_problem(l0: float, members: int):
     import jaxmps
     from jaxmps.calibrate import make_objective
 
-    heap = dict(HEAP, l0=l0)
+    heap = dict(HEAP, l0=l0, granular_model="paper")
     t_end = 1.0
     measured = float(make_objective(jaxmps.build_scene("repose", mu=MU_TRUE, **heap), ["mu"], ["repose_angle_deg"],
                                     t_end, members=members, seed=11).value(np.array([MU_TRUE]))[0][0])

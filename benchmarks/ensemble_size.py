@@ -27,7 +27,7 @@ def study(scene_name, observable, options, t_end, mus, sizes, seed=3):
 
     rows = []
     for m in sizes:
-        scene = jaxmps.build_scene(scene_name, mu=float(mus[0]), **options)
+        scene = jaxmps.build_scene(scene_name, mu=float(mus[0]), **{"granular_model": "paper", **options})
         objective = make_objective(scene, ["mu"], [observable], t_end, members=m, seed=seed)
         t0 = time.perf_counter()
         values = np.array([objective.value(np.array([mu]))[0][0] for mu in mus])

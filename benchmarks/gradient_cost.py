@@ -29,7 +29,7 @@ def objective_for(n_steps, checkpoint_every, members=1):
     import jaxmps
     from jaxmps.calibrate import make_objective
 
-    scene = jaxmps.build_scene("dam-break", material="solid", l0=0.005, mu=0.4)
+    scene = jaxmps.build_scene("dam-break", material="solid", l0=0.005, mu=0.4, granular_model="paper")
     t_end = n_steps * float(scene.params.dt)
     return scene, make_objective(scene, ["mu", "c_x"], ["runout_m"], t_end, members=members,
                                  checkpoint_every=checkpoint_every)

@@ -45,7 +45,8 @@ CONFIGS = {
 
 
 def run(name, options, l0=0.01, mu=0.4, settle_limit=4.0, hold=1.0, start=None):
-    scene = jaxmps.build_scene("repose", l0=l0, width=0.12, height=0.12, floor_length=0.8, mu=mu, **options)
+    scene = jaxmps.build_scene("repose", l0=l0, width=0.12, height=0.12, floor_length=0.8, mu=mu,
+                               **{"granular_model": "paper", **options})
     if start is not None:
         scene = dataclasses.replace(scene, state=scene.state.replace(position=start))
     solid = np.asarray(scene.state.kind) == jaxmps.SOLID
@@ -94,7 +95,7 @@ def main():
             from jaxmps.calibrate import perturbed_positions
 
             base = jaxmps.build_scene("repose", l0=0.01, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
-                                      **CONFIGS[c])
+                                      **{"granular_model": "paper", **CONFIGS[c]})
             if args.lattice:
                 rows.append(run(c, CONFIGS[c], settle_limit=args.settle_limit))
             rows += [run(c, CONFIGS[c], settle_limit=args.settle_limit, start=x)

@@ -31,7 +31,8 @@ import json, sys, time
 import numpy as np, jax, jaxmps
 from jaxmps.calibrate import make_objective
 l0, t_end, members = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
-scene = jaxmps.build_scene("granular-collapse", mu=0.5, l0=l0, width=0.1, height=0.2, floor_length=0.6)
+scene = jaxmps.build_scene("granular-collapse", mu=0.5, l0=l0, width=0.1, height=0.2, floor_length=0.6,
+                           granular_model="paper")
 objective = make_objective(scene, ["mu", "c_w"], ["runout_m"], t_end, members=members)
 theta = np.array([0.5, 0.65])
 out = dict(devices=objective.devices, particles=scene.state.n_particles, steps=objective.n_steps)

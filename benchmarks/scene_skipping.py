@@ -60,7 +60,7 @@ def main():
     ]
     rows, reference = [], {}
     for material, label, options, forced in cases:
-        scene = jaxmps.build_scene("dam-break", l0=0.005, **options)
+        scene = jaxmps.build_scene("dam-break", l0=0.005, granular_model="paper", **options)
         if forced:  # trace a term the scene does not need (the scene validation would refuse it)
             scene = dataclasses.replace(scene, spec=dataclasses.replace(scene.spec, **forced))
         r = time_steps(scene)

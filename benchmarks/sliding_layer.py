@@ -26,7 +26,7 @@ def run(stage, rows, mu, speed, l0, length=0.4):
     import jax.numpy as jnp
 
     scene = jaxmps.build_scene("granular-collapse", l0=l0, width=length, height=rows * l0, floor_length=3 * length,
-                               mu=mu, friction_stage=stage)
+                               mu=mu, friction_stage=stage, granular_model="paper")
     solid = np.asarray(scene.state.kind) == jaxmps.SOLID
     velocity = np.asarray(scene.state.velocity).copy()
     velocity[solid, 0] = speed

@@ -92,7 +92,7 @@ def courant_sweep(l0, courants, sources, t_end, courant_max=None):
 # (plain pairwise friction: one part of the coulomb model, docs/model.md, *The hard core of grains*)
 PILE_SOLVES = {
     "implicit": (dict(granular_model="paper"), True),
-    "pairwise": (dict(friction_stage="pairwise"), False),
+    "pairwise": (dict(friction_stage="pairwise", granular_model="paper"), False),
     "coulomb": (dict(granular_model="coulomb"), True),
 }
 

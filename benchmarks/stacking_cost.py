@@ -41,7 +41,8 @@ def measure(scale, repeat):
     rows = {}
     for stage in ("implicit", "pairwise", "viscoplastic"):
         scene = jaxmps.build_scene("dam-break", material="solid", l0=0.005, width=0.15 * scale, height=0.30 * scale,
-                                   tank_width=0.60 * scale, tank_height=0.45 * scale, friction_stage=stage)
+                                   tank_width=0.60 * scale, tank_height=0.45 * scale, friction_stage=stage,
+                                   granular_model="paper")
         spec, params, state = scene.spec, scene.params, scene.state
         search = make_neighbor_search(spec)
         nbrs = search.allocate(state.position, extra_capacity=8)

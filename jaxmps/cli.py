@@ -7,7 +7,7 @@ Examples::
     jaxmps run hydrostatic --t-end 5 --set width=0.3
     jaxmps plot runs/dam-break
     jaxmps scenes
-    jaxmps calibrate repose --target repose_angle_deg=4 --fit mu --l0 0.01 --out runs/cal
+    jaxmps calibrate repose --target repose_angle_deg=20 --fit mu --l0 0.01 --jacobian secant --out runs/cal
 """
 
 from __future__ import annotations
@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--frame-dt", type=float, default=None, help="time between saved frames in s (default t_end/50)")
     run.add_argument("--out", default=None, help="output folder (default runs/SCENE)")
     run.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="set a scene option, "
-                     "parameter or solver setting; repeatable")
+                     "parameter or solver setting; repeatable. Solids get granular_model=coulomb (pairwise Coulomb "
+                     "contacts with a hard core) unless granular_model=paper (the paper's friction) is set")
     run.add_argument("--float64", action="store_true", help="run in double precision")
     run.add_argument("--resume", action="store_true", help="continue the killed or stopped run in --out from its "
                      "checkpoint (same scene and options; a larger --t-end extends it)")

@@ -305,7 +305,7 @@ def scene_options(name: str) -> dict[str, Any]:
     for f in dataclasses.fields(SolverSpec):
         if f.name not in ("dim", "l0", "domain_lo", "domain_hi", "n_dummy"):
             opts.setdefault(f.name, f.default)
-    opts["granular_model"] = "paper"
+    opts["granular_model"] = "auto"
     return opts
 
 
@@ -369,32 +369,54 @@ GRANULAR_MODELS: dict[str, dict[str, Any]] = {
 }
 """Option sets that ``granular_model`` names (docs/model.md, *Granular friction*).
 
-``"paper"`` (default): the paper's friction with the stacking weight, ``C_w = 0.65``, under the implicit
-static-friction condition. Its piles come to rest, but its deposits lie far below tan θ = μ.
-``"coulomb"`` (beyond the paper): friction between contact pairs (``friction_stage="pairwise"``, 60
-sweeps), a hard core at 0.9 l0 solved with the contacts (10 sweeps), no gradient correction, one
-column's load as the normal force (``C_w = 1``, ``C_x = 0.5``) and static friction 1.3 times kinetic.
-Its deposits come near tan θ = μ (18.5°, 34.0°, 42.1° at μ = 0.4, 0.6, 0.8 at the paper's spacing), and
-its settled heaps move below 1 mm/s. A step costs about twice the paper model's.
+``"coulomb"`` (beyond the paper; what :func:`build_scene` gives a scene with solids unless told
+otherwise): friction between contact pairs (``friction_stage="pairwise"``, 60 sweeps), a hard core at
+0.9 l0 solved with the contacts (10 sweeps), no gradient correction, one column's load as the normal
+force (``C_w = 1``, ``C_x = 0.5``) and static friction 1.3 times kinetic. Its μ = 0.4 column stands against
+the back wall with a slope near tan⁻¹ μ, its deposits come near tan θ = μ (18.5°, 34.0°, 42.1° at μ = 0.4,
+0.6, 0.8 at the paper's spacing) and its settled heaps move below 1 mm/s. A step costs about twice the
+paper model's.
+``"paper"``: the paper's friction with the stacking weight, ``C_w = 0.65``, under the implicit
+static-friction condition (the solver's own defaults; what the scene functions build). Its piles come to
+rest, but its columns spread and its deposits lie far below tan θ = μ.
 """
+
+GRANULAR_MODEL_DEFAULT = "auto"
+"""``granular_model`` when none is given: ``"coulomb"`` for a scene with solids, ``"paper"`` (no option
+changed) for a fluid-only one, whose fluid the coulomb set would change (it turns the gradient correction off)."""
 
 
 def build_scene(name: str, dtype=None, **options) -> Scene:
     """Builds scene ``name`` with ``options`` routed to the scene, the parameters or the spec.
 
-    ``granular_model`` (``"paper"`` or ``"coulomb"``, see :data:`GRANULAR_MODELS`) sets a group of
-    friction options at once; an option given explicitly overrides the group's value.
+    ``granular_model`` (``"coulomb"``, ``"paper"`` or ``"auto"``, see :data:`GRANULAR_MODELS`) sets a
+    group of friction options at once; an option given explicitly overrides the group's value. ``"auto"``
+    (the default) is ``"coulomb"`` when the scene holds solid particles and ``"paper"`` otherwise; the
+    scene's ``info["granular_model"]`` records which.
 
     Raises:
         ValueError: for an unknown scene or option name (with suggestions), or a bad value.
     """
     fn = _scene_fn(name)
-    model = options.pop("granular_model", "paper")
-    if model not in GRANULAR_MODELS:
-        raise ValueError(f"granular_model={model!r}: choose one of {sorted(GRANULAR_MODELS)} ('paper': the paper's "
-                         f"friction, the default; 'coulomb': pairwise Coulomb contacts with a hard core)."
-                         f"{_suggest(str(model), list(GRANULAR_MODELS))}")
-    options = {**GRANULAR_MODELS[model], **options}
+    model = options.pop("granular_model", GRANULAR_MODEL_DEFAULT)
+    names = [GRANULAR_MODEL_DEFAULT, *GRANULAR_MODELS]
+    if model not in names:
+        raise ValueError(f"granular_model={model!r}: choose one of {names} ('coulomb': pairwise Coulomb contacts "
+                         f"with a hard core; 'paper': the paper's friction; 'auto', the default: 'coulomb' when "
+                         f"the scene holds solids).{_suggest(str(model), names)}")
+    if model == GRANULAR_MODEL_DEFAULT:
+        # built without the friction options first (a pairwise-only one would fail the paper's build); a
+        # fluid-only scene built so is final, a scene with solids is built again in the coulomb model
+        probe_options = {k: v for k, v in options.items() if k not in GRANULAR_MODELS["coulomb"]}
+        probe = _build(name, fn, dtype, probe_options)
+        model = "coulomb" if probe.spec.has_solid else "paper"
+        if model == "paper" and len(probe_options) == len(options):
+            return dataclasses.replace(probe, info=dict(probe.info, granular_model=model))
+    scene = _build(name, fn, dtype, {**GRANULAR_MODELS[model], **options})
+    return dataclasses.replace(scene, info=dict(scene.info, granular_model=model))
+
+
+def _build(name, fn, dtype, options) -> Scene:
     scene_args = set(inspect.signature(fn).parameters) - {"spec_options", "param_options", "dtype"}
     param_names = {f.name for f in dataclasses.fields(Params)} - {"dt", "nu"}
     spec_names = {f.name for f in dataclasses.fields(SolverSpec)} - {"dim", "l0", "domain_lo", "domain_hi", "n_dummy"}
@@ -410,5 +432,4 @@ def build_scene(name: str, dtype=None, **options) -> Scene:
             known = sorted(scene_args | param_names | spec_names | {"granular_model"})
             raise ValueError(f"unknown option {key!r} for scene {name!r}.{_suggest(key, known)} "
                              f"Known options: {', '.join(known)}")
-    scene = fn(**kwargs, spec_options=spec_options, param_options=param_options, dtype=dtype)
-    return dataclasses.replace(scene, info=dict(scene.info, granular_model=model))
+    return fn(**kwargs, spec_options=spec_options, param_options=param_options, dtype=dtype)

@@ -11,7 +11,9 @@ import pytest
 import jaxmps
 from jaxmps.calibrate import calibrate, identifiability, make_objective
 
-SMALL = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6)
+# the figures below were measured in the paper's model; the default coulomb model's derivatives are checked
+# in test_solid_rollout_gradient_matches_finite_differences_float64 and the CLI test runs it
+SMALL = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6, granular_model="paper")
 T_END = 0.3
 
 
@@ -41,7 +43,7 @@ def test_recovers_mu_from_both_sides(target_runout, start, tmp_path):
     assert (tmp_path / "calibration.png").stat().st_size > 0
 
 
-SLOPE = dict(l0=0.01, height=0.06, slope_deg=45.0)  # a 45° heap slumping for 0.15 s: angle 4-44° for mu 0.15-0.9
+SLOPE = dict(l0=0.01, height=0.06, slope_deg=45.0, granular_model="paper")  # a 45° heap slumping for 0.15 s: angle 4-44° for mu 0.15-0.9
 
 
 @pytest.fixture(scope="module")
@@ -114,9 +116,14 @@ def test_fluid_rollout_gradient_matches_finite_differences_float64():
             np.testing.assert_allclose(jac[:, 0], fd, rtol=0.1, err_msg=f"nu={nu}")
 
 
-def test_solid_rollout_gradient_matches_finite_differences_float64():
+@pytest.mark.parametrize("granular_model", ["paper", "coulomb"])
+def test_solid_rollout_gradient_matches_finite_differences_float64(granular_model):
+    """Measured in the coulomb model (pairwise contacts, hard core): the rollout derivatives of run-out and
+    final height at μ = 0.3, 0.5, 0.7 agree with central differences of 1e-6 to 4-5 digits (-0.0509605
+    against -0.0509598 at 0.3)."""
     with jax.enable_x64(True):
-        scene = jaxmps.build_scene("granular-collapse", mu=0.5, dtype=jnp.float64, **SMALL)
+        scene = jaxmps.build_scene("granular-collapse", mu=0.5, dtype=jnp.float64,
+                                   **{**SMALL, "granular_model": granular_model})
         objective = make_objective(scene, ["mu"], ["runout_m", "final_height_m"], 0.1, members=2)
         for mu in (0.3, 0.5, 0.7):
             _, jac, _ = objective.jacobian(np.array([mu]))
@@ -136,7 +143,8 @@ def test_angle_of_repose_rollout_gradient_matches_finite_differences_float64():
     steps is what the secant Jacobian of the calibration measures; this checks the derivative itself.
     """
     with jax.enable_x64(True):
-        scene = jaxmps.build_scene("slope", l0=0.01, height=0.06, slope_deg=30.0, mu=0.3, dtype=jnp.float64)
+        scene = jaxmps.build_scene("slope", l0=0.01, height=0.06, slope_deg=30.0, mu=0.3, dtype=jnp.float64,
+                                   granular_model="paper")
         objective = make_objective(scene, ["mu"], ["repose_angle_deg"], 0.1, members=2)
         slopes = []
         for mu in (0.2, 0.3, 0.4):

@@ -166,7 +166,7 @@ def test_commands_keep_compiled_rollouts_in_a_user_cache(tmp_path, monkeypatch):
 def test_solid_run_reports_granular_observables_and_stops_once_settled(tmp_path, capsys):
     """A run with solids writes the angle of repose with its flanks, run-out, height at the back wall and
     settle time into ``summary.json`` and draws the fitted pile; ``--settle-speed`` ends it once settled
-    (a pre-formed 20° heap at μ = 0.8, which holds)."""
+    (a pre-formed 20° heap at μ = 0.8, which holds, in the default coulomb model)."""
     out = tmp_path / "slope"
     rc = main(["run", "slope", "--l0", "0.02", "--t-end", "2.0", "--set", "mu=0.8", "--set", "slope_deg=20",
                "--settle-speed", "2e-3", "--out", str(out), "--no-progress"])
@@ -174,6 +174,7 @@ def test_solid_run_reports_granular_observables_and_stops_once_settled(tmp_path,
     summary = json.loads((out / "summary.json").read_text())
     seen = summary["observables"]
     assert summary["stopped_settled"] and summary["t_reached"] < 2.0
+    assert summary["info"]["granular_model"] == "coulomb"  # the default for a scene with solids
     assert 10.0 < seen["repose_angle_deg"] < 25.0 and {f["side"] for f in seen["repose_flanks"]} == {"left", "right"}
     assert seen["settle_time_s"] is not None and seen["settle_time_s"] <= summary["t_reached"]
     assert seen["runout_m"] > 0 and "surge_front" not in seen

@@ -57,6 +57,7 @@ def test_stacking_weight_on_lattice_counts_two_cx_columns():
 
 
 def _small(material, **kw):
+    kw.setdefault("granular_model", "paper")  # the paper's model unless a test names another
     return jaxmps.build_scene("dam-break", material=material, l0=0.02, width=0.1, height=0.2, tank_width=0.6,
                               tank_height=0.3, dt=0.001, **kw)
 
@@ -86,15 +87,23 @@ def test_friction_slows_the_collapse(solid_and_fluid_collapse):
     assert solid_h > fluid_h and solid_h > 0.5 * 0.2
 
 
-def _deposit(granular_model):
+def _deposit(granular_model, cached=True):
     """The small solid column (0.1 x 0.2 m, l0 = 2 cm, mu = 0.4) after 2 s: height at the back wall,
-    run-out, angle of the free flank, share of the grains still within the column's footprint."""
+    run-out, angle of the free flank, share of the grains still within the column's footprint, and the
+    final positions. ``cached=False`` runs it again."""
+    if cached and granular_model in _DEPOSITS:
+        return _DEPOSITS[granular_model]
     scene = _small("solid", mu=0.4, granular_model=granular_model)
     r = simulate(scene, t_end=2.0, frame_dt=0.5, progress=False)
     x, k = np.asarray(r.state.position), np.asarray(scene.state.kind)
     solid = x[k == jaxmps.SOLID]
-    return dict(height=ob.final_height_m(x, k, 0.02), runout=ob.runout_m(x, k, 0.02),
-                angle=ob.repose_angle_deg(x, k, 0.02), footprint=float(np.mean(solid[:, 0] < 0.1)))
+    d = dict(height=ob.final_height_m(x, k, 0.02), runout=ob.runout_m(x, k, 0.02),
+             angle=ob.repose_angle_deg(x, k, 0.02), footprint=float(np.mean(solid[:, 0] < 0.1)), position=x)
+    _DEPOSITS.setdefault(granular_model, d)
+    return d
+
+
+_DEPOSITS = {}
 
 
 @pytest.mark.parametrize("granular_model", [
@@ -111,8 +120,18 @@ def test_solid_column_deposit_stays_against_the_wall_with_a_slope(granular_model
     it: the test above). Measured with ``granular_model="coulomb"``: 0.178 m, 62 %, run-out 0.231 m,
     19.9 deg (tan^-1 0.4 = 21.8 deg)."""
     d = _deposit(granular_model)
-    assert d["height"] > 0.5 * 0.2 and d["footprint"] > 0.5, d
-    assert d["runout"] < 0.3 and 10.0 < d["angle"] < 30.0, d
+    summary = {key: value for key, value in d.items() if key != "position"}
+    assert d["height"] > 0.5 * 0.2 and d["footprint"] > 0.5, summary
+    assert d["runout"] < 0.3 and 10.0 < d["angle"] < 30.0, summary
+
+
+def test_coulomb_column_deposit_is_reproducible():
+    """The default model for solids (coulomb) run twice from the same inputs: the same particles to the
+    bit and the same angle (the issue asks for 0.1 deg); its contact sweeps are a fixed number of
+    deterministic Jacobi passes, no atomics."""
+    first, again = _deposit("coulomb"), _deposit("coulomb", cached=False)
+    np.testing.assert_array_equal(again["position"], first["position"])
+    assert abs(again["angle"] - first["angle"]) < 0.1
 
 
 def _synthetic_heap(theta_deg, rng):
@@ -176,7 +195,8 @@ def test_soft_angle_gradient_is_finite():
 
 @pytest.fixture(scope="module")
 def settled_heap():
-    scene = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4)
+    scene = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
+                               granular_model="paper")
     r = simulate(scene, t_end=1.0, frame_dt=0.05, progress=False)
     return scene, r
 
@@ -245,16 +265,25 @@ COULOMB_HEAP = dict(friction_stage="pairwise", hard_core_ratio=0.9, gradient_cor
 
 def test_granular_model_coulomb_is_the_near_coulomb_option_set():
     """``granular_model="coulomb"`` builds the same spec and parameters as its options written out, an
-    option given explicitly overrides the set's value, the default is the paper's model, and a misspelt
-    name is an error that suggests the right one."""
+    option given explicitly overrides the set's value, the default is coulomb for scenes with solids and
+    leaves fluid-only scenes as they were, and a misspelt name is an error that suggests the right one."""
     geometry = dict(l0=0.02, width=0.1, height=0.1, floor_length=0.4)
     named = jaxmps.build_scene("repose", granular_model="coulomb", **geometry)
     written = jaxmps.build_scene("repose", **COULOMB_HEAP, **geometry)
     assert named.spec == written.spec and named.params.as_dict() == written.params.as_dict()
     assert named.info["granular_model"] == "coulomb"
-    paper = jaxmps.build_scene("repose", **geometry)
+    paper = jaxmps.build_scene("repose", granular_model="paper", **geometry)
     assert paper.info["granular_model"] == "paper" and paper.spec.friction_stage == "implicit"
     assert paper.params.as_dict() != named.params.as_dict()
+    # the default: coulomb for a scene with solids, nothing changed (the paper's defaults) for a fluid one
+    default = jaxmps.build_scene("repose", **geometry)
+    assert default.info["granular_model"] == "coulomb" and default.spec == named.spec
+    fluid = jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3)
+    assert fluid.info["granular_model"] == "paper" and fluid.spec.gradient_correction
+    assert fluid.spec == jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3,
+                                            granular_model="paper").spec
+    assert jaxmps.build_scene("dam-break", l0=0.02, width=0.1, height=0.2, tank_width=0.3,
+                              material="solid").info["granular_model"] == "coulomb"
     override = jaxmps.build_scene("repose", granular_model="coulomb", static_friction_ratio=1.0, c_w=0.65, **geometry)
     assert override.spec.static_friction_ratio == 1.0 and float(override.params.c_w) == pytest.approx(0.65)
     assert override.spec.hard_core_ratio == 0.9
@@ -347,7 +376,7 @@ def _repose_pair_geometry():
     from jaxmps.neighbors import pair_geometry
     from jaxmps.operators import pair_weights
 
-    scene = jaxmps.build_scene("repose", l0=0.02, width=0.12, height=0.12, floor_length=0.8)
+    scene = jaxmps.build_scene("repose", l0=0.02, width=0.12, height=0.12, floor_length=0.8, granular_model="paper")
     spec = scene.spec
     search = make_neighbor_search(spec)
     nbrs = search.allocate(scene.state.position)
@@ -427,7 +456,8 @@ def test_pairwise_friction_is_equal_and_opposite_and_capped(capacity_scale):
 
 
 def _slope_run(slope_deg, mu, stage, t_end=0.5):
-    scene = jaxmps.build_scene("slope", l0=HEAP_L0, slope_deg=slope_deg, height=0.08, mu=mu, friction_stage=stage)
+    scene = jaxmps.build_scene("slope", l0=HEAP_L0, slope_deg=slope_deg, height=0.08, mu=mu, friction_stage=stage,
+                               granular_model="paper")
     search = make_neighbor_search(scene.spec)
     nbrs = search.allocate(scene.state.position, extra_capacity=16)
     rollout = jax.jit(make_rollout(scene.spec, search, int(round(t_end / float(scene.params.dt)))))
@@ -520,7 +550,7 @@ def test_viscoplastic_sliding_layer_decelerates_at_the_coulomb_rate():
     """
     rows, mu, U = 6, 0.4, 0.5
     scene = jaxmps.build_scene("granular-collapse", l0=L0, width=0.4, height=rows * L0, floor_length=1.2, mu=mu,
-                               friction_stage="viscoplastic")
+                               friction_stage="viscoplastic", granular_model="paper")
     solid = np.asarray(scene.state.kind) == jaxmps.SOLID
     velocity = np.asarray(scene.state.velocity).copy()
     velocity[solid, 0] = U

@@ -109,7 +109,7 @@ def test_a_collapsing_solid_column_keeps_its_grains_apart_and_its_packing_isotro
     0.60 l0 (5th percentile 0.62 l0, median 0.76 l0), with it (0.9) it stays at 0.90 l0; the vertical share of
     the contacts within 1.2 l0 is 0.46-0.48 either way at this size (0.73 without it at l0 = 1 cm, pairwise)."""
     scene = jaxmps.build_scene("dam-break", material="solid", l0=0.02, width=0.1, height=0.2, tank_width=0.3,
-                               mu=0.4, hard_core_ratio=0.9)
+                               mu=0.4, hard_core_ratio=0.9, granular_model="paper")
     physics.traced_terms.clear()
     result = simulate(scene, t_end=0.6, frame_dt=0.6, progress=False)
     assert physics.traced_terms["hard_core"] >= 1
@@ -133,7 +133,7 @@ def test_with_pairwise_friction_and_no_gradient_correction_the_heap_angle_follow
     """
     mu = 0.4
     scene = jaxmps.build_scene("repose", l0=0.01, mu=mu, friction_stage="pairwise", hard_core_ratio=0.9,
-                               gradient_correction=False)
+                               gradient_correction=False, granular_model="paper")
     result = simulate(scene, t_end=1.2, frame_dt=1.2, progress=False)
     angle = jaxmps.observables.repose_angle_deg(np.asarray(result.state.position), np.asarray(scene.state.kind),
                                                 scene.spec.l0)
@@ -168,4 +168,4 @@ def test_static_friction_ratio_is_validated():
     with pytest.raises(ValueError, match="static_friction_ratio"):
         jaxmps.build_scene("repose", l0=0.02, mu=0.4, friction_stage="pairwise", static_friction_ratio=0.9)
     with pytest.raises(ValueError, match="friction_stage='pairwise'"):
-        jaxmps.build_scene("repose", l0=0.02, mu=0.4, static_friction_ratio=1.2)
+        jaxmps.build_scene("repose", l0=0.02, mu=0.4, static_friction_ratio=1.2, granular_model="paper")

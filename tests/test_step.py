@@ -69,16 +69,18 @@ def test_grad_of_final_state_wrt_viscosity_is_finite_and_matches_fd(x64):
     assert float(fwd) == pytest.approx(float(g), rel=1e-6)
 
 
-@pytest.mark.parametrize("material, names", [("fluid", ("nu", "dt")), ("solid", ("mu", "c_w", "c_x", "dt"))])
-def test_single_step_passes_check_grads(x64, material, names):
+@pytest.mark.parametrize("material, model, names", [("fluid", "paper", ("nu", "dt")),
+                                                    ("solid", "paper", ("mu", "c_w", "c_x", "dt")),
+                                                    ("solid", "coulomb", ("mu", "c_w", "c_x"))])
+def test_single_step_passes_check_grads(x64, material, model, names):
     """``jax.test_util.check_grads`` (forward and reverse, against finite differences) on one step
-    of a moving dam break with respect to its traced parameters, float64. The step starts from the
+    of a moving dam break with respect to its traced parameters, float64, in both granular models. The step starts from the
     state after five steps, when the column has begun to fall and shed, so that the solid's friction
     is at its limit somewhere and its velocities depend on μ, C_w and C_x."""
     from jax.test_util import check_grads
 
     scene = jaxmps.build_scene("dam-break", material=material, l0=0.02, width=0.1, height=0.2,
-                               tank_width=0.3, tank_height=0.3, dtype=jnp.float64, cg_tol=1e-12,
+                               tank_width=0.3, tank_height=0.3, dtype=jnp.float64, cg_tol=1e-12, granular_model=model,
                                **({"nu": 1e-3} if material == "fluid" else {}))
     search = make_neighbor_search(scene.spec)
     nbrs = search.allocate(scene.state.position, extra_capacity=8)
@@ -101,6 +103,19 @@ def test_single_step_passes_check_grads(x64, material, names):
     sizes = [float(jnp.abs(t).max()) for t in tangents]
     assert min(sizes) > 1e-3, dict(zip(names, sizes))
     check_grads(velocity_after_step, values, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-4)
+    if model == "coulomb":
+        # The contact solve (capacities ∝ dt, the static threshold 0.1 |g| dt, the hard core) curves so
+        # strongly in dt that a central difference of 1e-6 s (0.1 % of dt) is off by 6e-4 of a derivative of
+        # 5.3 (measured); at 1e-8 s it agrees with the forward derivative to 2e-8.
+        dt = jnp.asarray(float(scene.params.dt), jnp.float64)
+
+        def of_dt(value):
+            new, _, _ = step(state, nbrs, scene.params.replace(dt=value))
+            return new.velocity[moving]
+
+        forward = jax.jvp(of_dt, (dt,), (jnp.ones_like(dt),))[1]
+        central = (of_dt(dt + 1e-8) - of_dt(dt - 1e-8)) / 2e-8
+        np.testing.assert_allclose(forward, central, rtol=1e-4, atol=1e-6)
 
 
 def test_fluid_step_never_traces_friction_and_solid_never_traces_viscosity():

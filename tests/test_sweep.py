@@ -235,7 +235,7 @@ def test_sweep_plot_draws_a_heatmap_for_a_full_two_parameter_grid(tmp_path):
 
 def test_settling_members_stop_early_with_the_same_deposit():
     """``settle_speed``: each member stops at rest; its deposit is the one a run to t_end leaves."""
-    small = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6)
+    small = dict(l0=0.02, width=0.1, height=0.2, floor_length=0.6, granular_model="paper")  # measured in it
     grid = {"mu": [0.4, 0.8]}
     early = sweep("granular-collapse", grid, t_end=1.5, shard=False, settle_speed=2e-3, **small)
     full = sweep("granular-collapse", grid, t_end=1.5, shard=False, **small)

@@ -25,7 +25,7 @@ TIMES = [0.3, 0.6, T_END]
 
 fig, axes = plt.subplots(len(STAGES), len(TIMES), figsize=(10, 6.0), squeeze=False)
 for row, stage in enumerate(STAGES):
-    scene = jaxmps.build_scene("dam-break", l0=L0, material="solid", mu=MU, friction_stage=stage)
+    scene = jaxmps.build_scene("dam-break", l0=L0, material="solid", mu=MU, friction_stage=stage, granular_model="paper")
     run = jaxmps.simulate(scene, t_end=T_END, frame_dt=0.1, progress=False)
     kind = np.asarray(scene.state.kind)
     final = np.asarray(run.frames["position"][-1])

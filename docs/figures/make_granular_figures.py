@@ -61,7 +61,7 @@ def fig4(l0, model):
 def repose_pile(l0):
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5))
     for ax, stage in zip(axes, ["implicit", "pairwise"]):
-        scene = jaxmps.build_scene("repose", l0=l0, mu=0.6, friction_stage=stage)
+        scene = jaxmps.build_scene("repose", l0=l0, mu=0.6, friction_stage=stage, granular_model="paper")
         run = jaxmps.simulate(scene, t_end=1.5, progress=False)
         fits = pile(ax, run.frames["position"][-1], np.asarray(scene.state.kind), l0)
         ax.set_title(f"friction_stage={stage!r}, μ = 0.6, t = 1.5 s: "

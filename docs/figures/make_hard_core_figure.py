@@ -29,7 +29,7 @@ times = [0.3, 0.6, T_END]
 fig, axes = plt.subplots(len(cases), len(times), figsize=(10, 7.2), squeeze=False)
 summary = {}
 for row, (name, options) in enumerate(cases.items()):
-    scene = jaxmps.build_scene("dam-break", material="solid", l0=L0, **options)
+    scene = jaxmps.build_scene("dam-break", material="solid", l0=L0, granular_model="paper", **options)
     run = jaxmps.simulate(scene, t_end=T_END, frame_dt=0.1, progress=False)
     kind = np.asarray(scene.state.kind)
     final = run.frames["position"][-1]
