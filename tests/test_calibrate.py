@@ -43,7 +43,8 @@ def test_recovers_mu_from_both_sides(target_runout, start, tmp_path):
     assert (tmp_path / "calibration.png").stat().st_size > 0
 
 
-SLOPE = dict(l0=0.01, height=0.06, slope_deg=45.0, granular_model="paper")  # a 45° heap slumping for 0.15 s: angle 4-44° for mu 0.15-0.9
+# a 45° heap slumping for 0.15 s: angle 4-44° for mu 0.15-0.9
+SLOPE = dict(l0=0.01, height=0.06, slope_deg=45.0, granular_model="paper")
 
 
 @pytest.fixture(scope="module")

@@ -127,8 +127,8 @@ def test_solid_column_deposit_stays_against_the_wall_with_a_slope(granular_model
 
 def test_coulomb_column_deposit_is_reproducible():
     """The default model for solids (coulomb) run twice from the same inputs: the same particles to the
-    bit and the same angle (the issue asks for 0.1 deg); its contact sweeps are a fixed number of
-    deterministic Jacobi passes, no atomics."""
+    bit and the same angle (the issue asks for 0.1 deg on CPU): its contact sweeps are a fixed number of
+    Jacobi passes."""
     first, again = _deposit("coulomb"), _deposit("coulomb", cached=False)
     np.testing.assert_array_equal(again["position"], first["position"])
     assert abs(again["angle"] - first["angle"]) < 0.1

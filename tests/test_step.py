@@ -74,9 +74,9 @@ def test_grad_of_final_state_wrt_viscosity_is_finite_and_matches_fd(x64):
                                                     ("solid", "coulomb", ("mu", "c_w", "c_x"))])
 def test_single_step_passes_check_grads(x64, material, model, names):
     """``jax.test_util.check_grads`` (forward and reverse, against finite differences) on one step
-    of a moving dam break with respect to its traced parameters, float64, in both granular models. The step starts from the
-    state after five steps, when the column has begun to fall and shed, so that the solid's friction
-    is at its limit somewhere and its velocities depend on μ, C_w and C_x."""
+    of a moving dam break with respect to its traced parameters, float64, in both granular models. The
+    step starts from the state after five steps, when the column has begun to fall and shed, so that the
+    solid's friction is at its limit somewhere and its velocities depend on μ, C_w and C_x."""
     from jax.test_util import check_grads
 
     scene = jaxmps.build_scene("dam-break", material=material, l0=0.02, width=0.1, height=0.2,
