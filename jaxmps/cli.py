@@ -224,7 +224,8 @@ def _cmd_run(args) -> int:
     out = args.out or f"runs/{args.scene}"
     step_text = (f"adaptive step at Courant {adaptive:g}, at most {float(scene.params.dt):.3g} s" if adaptive
                  else f"dt = {float(scene.params.dt):.3g} s")
-    print(f"jaxmps: {scene.name}, {scene.state.n_particles} particles, {step_text} -> {out}")
+    model_text = f", granular model {scene.info.get('granular_model')}" if scene.spec.has_solid else ""
+    print(f"jaxmps: {scene.name}, {scene.state.n_particles} particles, {step_text}{model_text} -> {out}")
     try:
         summary = run_and_record(scene, out, args.t_end, args.frame_dt, progress=not args.no_progress,
                                  pictures=not args.no_pictures, resume=args.resume,

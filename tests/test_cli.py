@@ -175,9 +175,11 @@ def test_solid_run_reports_granular_observables_and_stops_once_settled(tmp_path,
     seen = summary["observables"]
     assert summary["stopped_settled"] and summary["t_reached"] < 2.0
     assert summary["info"]["granular_model"] == "coulomb"  # the default for a scene with solids
+    printed = capsys.readouterr().out
+    assert "granular model coulomb" in printed
     assert 10.0 < seen["repose_angle_deg"] < 25.0 and {f["side"] for f in seen["repose_flanks"]} == {"left", "right"}
     assert seen["settle_time_s"] is not None and seen["settle_time_s"] <= summary["t_reached"]
     assert seen["runout_m"] > 0 and "surge_front" not in seen
-    assert (out / "pile.png").stat().st_size > 0 and "angle of repose" in capsys.readouterr().out
+    assert (out / "pile.png").stat().st_size > 0 and "angle of repose" in printed
     assert main(["run", "slope", "--l0", "0.02", "--settle-speed", "-1", "--out", str(tmp_path / "bad")]) == 2
     assert "settle_speed=-1.0" in capsys.readouterr().err
