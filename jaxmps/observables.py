@@ -288,16 +288,17 @@ def final_height_m(position, kind, l0: float, band: float | None = None) -> floa
     return float(column_height(position, kind, l0, band))
 
 
-def deposit_observables(position, kind, l0: float) -> dict:
-    """A granular deposit's observables from one frame (host numpy), named as in ``summary.json``,
-    ``sweep.csv`` and :mod:`jaxmps.calibrate`: ``runout_m``, ``final_height_m`` and
-    ``repose_angle_deg`` (NaN where no flank can be fitted)."""
-    try:
-        angle = repose_angle_deg(position, kind, l0)
-    except ValueError:  # no moving particle: no pile to fit
-        angle = float("nan")
-    return dict(runout_m=runout_m(position, kind, l0), final_height_m=final_height_m(position, kind, l0),
-                repose_angle_deg=angle)
+def deposit_observables(position, kind, l0: float, angle: bool = True) -> dict:
+    """A deposit's observables from one frame (host numpy), named as in ``summary.json``,
+    ``sweep.csv`` and :mod:`jaxmps.calibrate`: ``runout_m``, ``final_height_m`` and, with ``angle``
+    (granular scenes), ``repose_angle_deg`` (NaN where no flank can be fitted)."""
+    out = dict(runout_m=runout_m(position, kind, l0), final_height_m=final_height_m(position, kind, l0))
+    if angle:
+        try:
+            out["repose_angle_deg"] = repose_angle_deg(position, kind, l0)
+        except ValueError:  # no moving particle: no pile to fit
+            out["repose_angle_deg"] = float("nan")
+    return out
 
 
 def settle_time_s(times, kinetic, threshold: float, window: float) -> float:

@@ -62,16 +62,11 @@ def final_observables(scene, position, velocity) -> dict:
     kind = np.asarray(scene.state.kind)
     l0 = scene.spec.l0
     moving = obs.moving_mask(kind)
-    deposit = obs.deposit_observables(position, kind, l0)
-    out = dict(
-        runout_m=deposit["runout_m"],
-        final_height_m=deposit["final_height_m"],
-        max_speed_final=float(np.linalg.norm(velocity[moving], axis=-1).max()),
-    )
+    # a fluid has no pile: its members skip the angle's fit
+    out = obs.deposit_observables(position, kind, l0, angle=scene.spec.has_solid)
+    out["max_speed_final"] = float(np.linalg.norm(velocity[moving], axis=-1).max())
     if "tank_size" in scene.info:
         out["surge_front_final_m"] = float(obs.surge_front(position, kind, l0, x_max=scene.info["tank_size"][0]))
-    if scene.spec.has_solid:
-        out["repose_angle_deg"] = deposit["repose_angle_deg"]
     return out
 
 
