@@ -1,11 +1,12 @@
 """The GPU checks of issue 6 in one prepared script: dam-break cost per step at 10^5-10^6 particles and
 the throughput of a vmapped parameter sweep, on whatever device JAX starts on.
 
-    python benchmarks/device_checks.py [--budget-s 420] [--scales 6,9,13,18] [--members 1,4,16,64,256]
+    python benchmarks/device_checks.py [--budget-s 420] [--scales 7.5,11,16,24] [--members 1,4,16,64,256]
     python benchmarks/device_checks.py --scales 0.5,0.8 --members 1,2 --name /tmp/device_checks_smoke  # CPU smoke run
 
 Part 1 is ``scaling.py``'s measurement (the paper's dam break scaled up by a factor ``s`` at l0 = 5 mm:
-about 3,000 s² particles, so 6 / 9 / 13 / 18 give about 1.1e5 / 2.5e5 / 5.1e5 / 9.8e5), 40 steps after
+1,800 s² fluid and about 1,200 s wall and dummy particles, so 7.5 / 11 / 16 / 24 give about 1.1e5 / 2.3e5 /
+4.8e5 / 1.07e6 particles; scale 6 measured 72,032 on this CPU, 452 ms a step), 40 steps after
 the compiling call, with the particle-steps per second and the log-log slope. Part 2 runs the dam break
 at l0 = 1 cm to ``--t-end`` for batches of members (ν spread over 1e-6-1e-2) vmapped in lockstep on one
 device, against one member jitted alone: members × simulated seconds per wall second, after compilation,
@@ -71,7 +72,7 @@ def sweep_runner(l0: float, t_end: float):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scales", default="6,9,13,18", help="dam-break scale factors of part 1 (comma-separated)")
+    ap.add_argument("--scales", default="7.5,11,16,24", help="dam-break scale factors of part 1 (comma-separated)")
     ap.add_argument("--members", default="1,4,16,64,256", help="batch sizes of part 2 (comma-separated)")
     ap.add_argument("--l0", type=float, default=0.01, help="spacing of part 2's dam break (m)")
     ap.add_argument("--t-end", type=float, default=0.05, help="simulated time of each sweep call (s)")
