@@ -98,17 +98,19 @@ def main():
             slope = float(np.polyfit(n, np.log([r["ms_per_step"] for r in scaling_rows]), 1)[0])
         notes = (f"Device: {device}. Part 1: the paper's dam break scaled up (scaling.py's measurement, 40 steps "
                  f"after the compiling call); log-log slope of ms/step against particles: "
-                 f"{'n/a' if slope is None else f'{slope:.3f}'}. Part 2: the dam break at l0 = {args.l0} m to "
-                 f"t = {args.t_end} s, members vmapped in lockstep on one device (ν over 1e-6-1e-2), median of "
-                 f"{args.repeats} calls after compilation; the last column is members × simulated seconds per "
-                 f"wall second, against {sweep_rows[0]['single_sim_s_per_wall_s']:.3g} for one member jitted "
-                 f"alone." if sweep_rows else "")
+                 f"{'n/a' if slope is None else f'{slope:.3f}'}.")
+        if sweep_rows:
+            notes += (f" Part 2: the dam break at l0 = {args.l0} m to t = {args.t_end} s, members vmapped in lockstep "
+                      f"on one device (ν over 1e-6-1e-2), median of {args.repeats} calls after compilation; the last "
+                      f"column is members × simulated seconds per wall second, against "
+                      f"{sweep_rows[0]['single_sim_s_per_wall_s']:.3g} for one member jitted alone.")
+        notes += " 'first call' is the compiling call, its run included."
         if skipped:
             notes += " Skipped for the time budget (--budget-s): " + ", ".join(skipped) + "."
         common.write(args.name, dict(device=device, scaling=scaling_rows, scaling_slope=slope, sweep=sweep_rows,
                                      skipped=skipped, budget_s=args.budget_s),
                      ["part", "particles or members", "fluid or particles", "ms/step (batch)", "particle-steps/s",
-                      "CG it/step", "compile (s)", "members sim-s / wall-s"], table, notes)
+                      "CG it/step", "first call (s)", "members sim-s / wall-s"], table, notes)
 
     expected = None  # seconds the next row is expected to take
     for scale in [float(s) for s in args.scales.split(",") if s]:
