@@ -154,7 +154,8 @@ def main():
                   f"(one alone: {sim_s / single_s:.3g})", flush=True)
             expected = took * 4.5  # the next batch is four times larger, and its compile
             write()
-    write()
+    if skipped or not (scaling_rows or sweep_rows):
+        write()  # the skipped rows come after the last row written
 
 
 if __name__ == "__main__":
