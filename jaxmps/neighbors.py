@@ -238,6 +238,48 @@ def gather(values: jax.Array, geometry: PairGeometry) -> jax.Array:
     return values.at[geometry.idx].get(mode="promise_in_bounds")
 
 
+def compact_slots(geometry: PairGeometry, keep: jax.Array, width: int,
+                  far: float) -> tuple[PairGeometry, jax.Array, jax.Array]:
+    """The slots where ``keep`` holds, moved to the front of each row, the rows cut to ``width`` slots.
+
+    For an iterative pair solve whose pairs are a few of a row's neighbours (the contacts within
+    the number-density radius are about a third of the list at the largest radius plus the skin):
+    its sweeps then run over ``[rows, width]`` instead of ``[rows, k]`` arrays. Kept slots stay in
+    their order; the slots past a row's kept ones are empty (``valid`` False, distance beyond every
+    radius, index 0).
+
+    Args:
+        geometry: pair geometry over the full list, ``[rows, k]``.
+        keep: ``[rows, k]`` bool, the slots to keep.
+        width: slots per row of the result (static); at most ``k`` is used.
+        far: distance of the empty slots (beyond every radius, as in :func:`pair_geometry`).
+
+    Returns:
+        ``(sub, order, overflow)``: the geometry ``[rows, width]``; ``order`` ``[rows, width]`` int,
+        the full list's slot of each kept slot (for :func:`take_slots`); ``overflow`` ``[]`` bool, a
+        row had more than ``width`` slots to keep (the caller reports it as a list overflow, so the
+        driver reallocates a longer list, with a proportionally wider sub-list, and re-runs).
+    """
+    k = keep.shape[1]
+    width = max(1, min(int(width), k))
+    order = jnp.argsort(~keep, axis=1, stable=True)[:, :width]
+    kept = jnp.take_along_axis(keep, order, axis=1)
+    sub = PairGeometry(
+        idx=jnp.where(kept, jnp.take_along_axis(geometry.idx, order, axis=1), 0),
+        valid=kept & jnp.take_along_axis(geometry.valid, order, axis=1),
+        displacement=jnp.where(kept[..., None], jnp.take_along_axis(geometry.displacement, order[..., None], axis=1),
+                               0.0),
+        distance=jnp.where(kept, jnp.take_along_axis(geometry.distance, order, axis=1), far),
+    )
+    overflow = jnp.max(jnp.sum(keep, axis=1)) > width
+    return sub, order, overflow
+
+
+def take_slots(values: jax.Array, order: jax.Array) -> jax.Array:
+    """``values[i, order[i, s]]``: a ``[rows, k]`` pair array on the slots chosen by :func:`compact_slots`."""
+    return jnp.take_along_axis(values, order, axis=1)
+
+
 SLOT_BLOCK = 8
 """Width of the column blocks :func:`slot_sum` adds before it adds the block's columns."""
 

@@ -548,7 +548,11 @@ def simulate(scene, t_end: float, frame_dt: float | None = None, *, frames_per_c
                 # Re-run the chunk from its saved start with a larger list (shapes change: recompiles).
                 reallocations += 1
                 occupancy = int(start.nbrs.idx.shape[1])
-                nbrs = search.allocate(start.state.position, extra_capacity=max(4, occupancy // 4))
+                grow = max(4, occupancy // 4)
+                # at least a quarter longer than the list that overflowed: what overflowed may have come later
+                # in the chunk than its start, or be the contacts' sub-list, whose width follows the list's
+                fresh = int(search.allocate(start.state.position).idx.shape[1])
+                nbrs = search.allocate(start.state.position, extra_capacity=max(grow, occupancy + grow - fresh))
                 carry = dataclasses.replace(start, nbrs=nbrs)  # new shapes: the runner retraces
                 if reallocations > 20:
                     raise SimulationError("the neighbour list kept overflowing after 20 reallocations; particles are "

@@ -33,13 +33,14 @@ Order of operations (Koshizuka & Oka 1996, §3):
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 
 from . import pressure as pressure_lib
-from .neighbors import NeighborSearch, gather, overflowed, own, pair_geometry
+from .neighbors import NeighborSearch, compact_slots, gather, overflowed, own, pair_geometry, take_slots
 from .kernels import flat_surface_ghost_table
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide, hard_core
@@ -54,6 +55,9 @@ from .state import DUMMY, FLUID, SOLID, WALL, ParticleState
 NEIGHBOR_OVERFLOW = 1
 NONFINITE = 2
 COURANT = 4
+
+CONTACT_HEADROOM = 1.3
+"""Width of the pairwise friction's contact sub-list over the list's share of the contact radius's volume."""
 
 ERROR_MESSAGES = {
     NEIGHBOR_OVERFLOW: "the neighbour list ran out of capacity",
@@ -166,9 +170,12 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                                          n0_lap, lam, l0)
 
     crossing = contact_crossing_constant(spec.dim, spec.re_density)
+    # the contact radius's share of the volume the neighbour list covers (its radius plus the skin)
+    contact_share = (spec.re_density / (spec.cutoff / l0 + spec.neighbor_skin)) ** spec.dim
 
     def contact_friction(velocity, position, pressure_rows, kind_all, geometry, params, rows, start_velocity):
-        """Velocity change ``[rows, dim]`` of pairwise Coulomb friction (``friction_stage="pairwise"``).
+        """``(velocity change [rows, dim], contacts overflowed [])`` of pairwise Coulomb friction
+        (``friction_stage="pairwise"``).
 
         ``start_velocity``: ``[n, dim]`` velocities at the start of the step; with
         ``static_friction_ratio > 1`` a contact whose two sides moved apart by less than a tenth of
@@ -195,7 +202,14 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                               for d in range(spec.dim))  # [rows, k], one coordinate at a time
             at_rest = relative_sq < (0.1 * params.dt) ** 2 * jnp.sum(params.gravity ** 2)
             capacity = jnp.where(at_rest, spec.static_friction_ratio * capacity, capacity)
-        return pairwise_friction(velocity, solid, static, geometry, w_contact, capacity, spec.friction_sweeps)
+        # The sweeps run over the contacts alone (about a third of the list's slots): a sub-list as wide
+        # as the list's share of the contact radius's volume, with 30 % head-room; a row with more
+        # contacts reports a list overflow, and the longer list gets a wider sub-list.
+        width = math.ceil(CONTACT_HEADROOM * geometry.idx.shape[1] * contact_share)
+        contacts, order, overflow = compact_slots(geometry, w_contact > 0, width, far)
+        du = pairwise_friction(velocity, solid, static, contacts, take_slots(w_contact, order),
+                               take_slots(capacity, order), spec.friction_sweeps)
+        return du, overflow
 
     def explicit_acceleration(state, kind_all, geometry, carries_pressure_j, params, rows):
         """Gravity plus the paper's explicit friction (``friction_stage="explicit"``) → ``[rows, dim]``."""
@@ -355,8 +369,9 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 position = position + dt * du
         elif spec.friction != "none" and spec.friction_stage == "pairwise":
             with jax.named_scope("friction"):
-                du = contact_friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry, params, rows,
-                                      state.velocity)
+                du, contacts_overflow = contact_friction(_pad_rows(velocity, n), full_r_star, p, kind_all, geometry,
+                                                         params, rows, state.velocity)
+                error = error | jnp.where(contacts_overflow, NEIGHBOR_OVERFLOW, 0)
                 velocity = velocity + du
                 position = position + dt * du
 

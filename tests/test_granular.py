@@ -455,6 +455,52 @@ def test_pairwise_friction_is_equal_and_opposite_and_capped(capacity_scale):
         assert np.abs(slip[on]).mean() < 0.05 * np.abs(before[on]).mean()
 
 
+def test_pairwise_friction_on_the_contact_sub_list_equals_the_full_list():
+    """The step runs the friction sweeps on the contacts alone (``compact_slots``): on the repose column
+    with random velocities and capacities that cap some pairs, the result equals the sweeps over the
+    whole list to float32 round-off, and a sub-list narrower than a row's contacts reports it."""
+    from jaxmps.neighbors import compact_slots, take_slots
+    from jaxmps.physics.friction import pairwise_friction
+
+    scene, geometry, w, solid, static, rows = _contact_setup(free_floating=False)
+    n = scene.state.position.shape[0]
+    rng = np.random.default_rng(4)
+    u = jnp.where(solid[:, None], jnp.asarray(rng.normal(0, 0.1, (n, 2)), jnp.float32), 0.0)
+    # symmetric in (i, j), as the step's capacities are: a function of the unordered pair's distance
+    capacity = jnp.where(w > 0, 0.02 * (1.0 + jnp.cos(400.0 * geometry.distance)), 0.0)
+    full = np.asarray(pairwise_friction(u, solid, static, geometry, w, capacity, sweeps=40))
+    contacts = int((np.asarray(w) > 0).sum(axis=1).max())
+    assert 0 < contacts < geometry.idx.shape[1] // 2  # the sub-list is much narrower than the list
+    far = 2.0 * scene.spec.cutoff + scene.spec.l0
+    sub, order, overflow = compact_slots(geometry, w > 0, contacts, far)
+    assert sub.idx.shape[1] == contacts and not bool(overflow)
+    compact = np.asarray(pairwise_friction(u, solid, static, sub, take_slots(w, order), take_slots(capacity, order),
+                                           sweeps=40))
+    assert np.abs(full).max() > 1e-3  # friction acts
+    np.testing.assert_allclose(compact, full, rtol=0, atol=1e-6 * np.abs(full).max())
+    assert bool(compact_slots(geometry, w > 0, contacts - 1, far)[2])  # one slot short: an overflow
+
+
+def test_a_contact_sub_list_too_narrow_reallocates_and_gives_the_same_run(monkeypatch):
+    """With the sub-list's head-room cut from 1.3 to 0.6, the contacts overflow it: the driver reallocates a
+    longer list (a wider sub-list) and re-runs the chunk, ending where the run at the default width ends."""
+    import jaxmps.step as step_module
+
+    def run():
+        scene = jaxmps.build_scene("repose", l0=0.02, width=0.12, height=0.12, floor_length=0.4, mu=0.4)
+        return simulate(scene, t_end=0.1, frame_dt=0.05, progress=False)
+
+    from jaxmps import rollout
+
+    reference = run()
+    monkeypatch.setattr(step_module, "CONTACT_HEADROOM", 0.6)
+    rollout._cached_runner.cache_clear()  # the step is traced again, with the narrow sub-list
+    narrow = run()
+    rollout._cached_runner.cache_clear()  # later runs get the default width back
+    assert reference.reallocations == 0 and narrow.reallocations > 0
+    np.testing.assert_allclose(np.asarray(narrow.state.position), np.asarray(reference.state.position), atol=1e-5)
+
+
 def _slope_run(slope_deg, mu, stage, t_end=0.5):
     scene = jaxmps.build_scene("slope", l0=HEAP_L0, slope_deg=slope_deg, height=0.08, mu=mu, friction_stage=stage,
                                granular_model="paper")
