@@ -42,7 +42,8 @@ def scenes():
             (dam, dam.state)}
 
 
-def build(scene, headroom, steps):
+def build(scene, state, headroom, steps):
+    """``(call, compile seconds, final positions, list width)`` of a rollout traced at ``headroom``."""
     import jax
 
     import jaxmps.step as step_module
@@ -50,13 +51,18 @@ def build(scene, headroom, steps):
     from jaxmps.rollout import make_rollout
 
     old = step_module.CONTACT_HEADROOM
-    step_module.CONTACT_HEADROOM = headroom
+    step_module.CONTACT_HEADROOM = headroom  # read when the step is traced: at the first call below
     try:
         search = make_neighbor_search(scene.spec)
         rollout = jax.jit(make_rollout(scene.spec, search, n_steps=steps))
-        return rollout, search
+        nbrs = search.allocate(state.position, extra_capacity=8)
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(rollout(state, nbrs, scene.params))
+        compile_s = time.perf_counter() - t0
     finally:
         step_module.CONTACT_HEADROOM = old
+    return (lambda: jax.block_until_ready(rollout(state, nbrs, scene.params)), compile_s,
+            np.asarray(out[0].position), int(nbrs.idx.shape[1]))
 
 
 def main():
@@ -64,21 +70,14 @@ def main():
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--steps", type=int, default=100)
     args = ap.parse_args()
-    import jax
-
     import jaxmps.step as step_module
 
     rows, table = [], []
     for name, (scene, state) in scenes().items():
         runs = {}
         for way, headroom in (("sub-list", step_module.CONTACT_HEADROOM), ("whole list", WIDE)):
-            rollout, search = build(scene, headroom, args.steps)
-            nbrs = search.allocate(state.position, extra_capacity=8)
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(rollout(state, nbrs, scene.params))  # compiles
-            runs[way] = dict(call=lambda r=rollout, n=nbrs: jax.block_until_ready(r(state, n, scene.params)),
-                             compile_s=time.perf_counter() - t0, times=[], position=np.asarray(out[0].position),
-                             width=int(nbrs.idx.shape[1]))
+            call, compile_s, position, width = build(scene, state, headroom, args.steps)
+            runs[way] = dict(call=call, compile_s=compile_s, times=[], position=position, width=width)
         for _ in range(args.rounds):
             for way, run in runs.items():
                 t0 = time.perf_counter()
