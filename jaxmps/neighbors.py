@@ -263,20 +263,20 @@ def compact_slots(geometry: PairGeometry, keep: jax.Array, width: int,
     k = keep.shape[1]
     width = max(1, min(int(width), k))
     order = jnp.argsort(~keep, axis=1, stable=True)[:, :width]
-    kept = jnp.take_along_axis(keep, order, axis=1)
+    kept = take_slots(keep, order)
     sub = PairGeometry(
-        idx=jnp.where(kept, jnp.take_along_axis(geometry.idx, order, axis=1), 0),
-        valid=kept & jnp.take_along_axis(geometry.valid, order, axis=1),
-        displacement=jnp.where(kept[..., None], jnp.take_along_axis(geometry.displacement, order[..., None], axis=1),
-                               0.0),
-        distance=jnp.where(kept, jnp.take_along_axis(geometry.distance, order, axis=1), far),
+        idx=jnp.where(kept, take_slots(geometry.idx, order), 0),
+        valid=kept & take_slots(geometry.valid, order),
+        displacement=jnp.where(kept[..., None], take_slots(geometry.displacement, order[..., None]), 0.0),
+        distance=jnp.where(kept, take_slots(geometry.distance, order), far),
     )
     overflow = jnp.max(jnp.sum(keep, axis=1)) > width
     return sub, order, overflow
 
 
 def take_slots(values: jax.Array, order: jax.Array) -> jax.Array:
-    """``values[i, order[i, s]]``: a ``[rows, k]`` pair array on the slots chosen by :func:`compact_slots`."""
+    """``values[i, order[i, s], ...]``: a ``[rows, k, ...]`` pair array on the slots chosen by
+    :func:`compact_slots` (``order`` with trailing unit axes for trailing dimensions)."""
     return jnp.take_along_axis(values, order, axis=1)
 
 

@@ -495,8 +495,10 @@ def test_a_contact_sub_list_too_narrow_reallocates_and_gives_the_same_run(monkey
     reference = run()
     monkeypatch.setattr(step_module, "CONTACT_HEADROOM", 0.6)
     rollout._cached_runner.cache_clear()  # the step is traced again, with the narrow sub-list
-    narrow = run()
-    rollout._cached_runner.cache_clear()  # later runs get the default width back
+    try:
+        narrow = run()
+    finally:
+        rollout._cached_runner.cache_clear()  # later runs on this worker get the default width back
     assert reference.reallocations == 0 and narrow.reallocations > 0
     np.testing.assert_allclose(np.asarray(narrow.state.position), np.asarray(reference.state.position), atol=1e-5)
 
