@@ -132,6 +132,96 @@ def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown,
     return PressureSystem(idx=idx, off=off, diagonal=diag, multigrid=multigrid)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ProjectionSystem:
+    """The exact projection's operator ``A p = Gᵀ G p + α ρ/dt² p`` on the unknown rows
+    (``SolverSpec.projection="exact"``), applied in two passes over the list, never assembled.
+
+    ``G p_i = Σ_j (p_i + p_j) e_ij`` on the moving rows (zero elsewhere) with
+    ``e_ij = d/n0 r_ij w_ij/|r_ij|²`` (the momentum-conserving sum form), and
+    ``D v_i = Σ_j (v_j - v_i)·e_ij`` (:func:`jaxmps.operators.divergence` on the same weights)
+    its negative adjoint on a symmetric list, ``D = -Gᵀ``; so ``A = -D G + α ρ/dt²``, symmetric
+    positive definite on the unknowns.
+
+    Attributes:
+        idx: ``[rows, k]`` neighbour indices, empty slots and trailing dummies pointed at row 0.
+        in_rows: ``[rows, k]`` bool, the slot holds a row (dummies carry no pressure and no velocity).
+        coef: ``[rows, k]`` ``d/n0 w_ij/|r_ij|²`` (zero in empty slots, dummies included).
+        displacement: ``[rows, k, dim]`` ``r_j - r_i``.
+        moving: ``[rows]`` bool, rows the gradient moves (fluid and solid).
+        unknown: ``[rows]`` bool, rows whose pressure is solved for.
+        shift: ``[]`` the compressibility term ``α ρ/dt²``.
+        diagonal: ``[rows]`` the Jacobi diagonal (1 on rows whose pressure is fixed at 0).
+    """
+
+    idx: jax.Array
+    in_rows: jax.Array
+    coef: jax.Array
+    displacement: jax.Array
+    moving: jax.Array
+    unknown: jax.Array
+    shift: jax.Array
+    diagonal: jax.Array
+    multigrid: None = None
+
+    def gather_rows(self, values: jax.Array) -> jax.Array:
+        """``values[j]`` of ``[rows, ...]`` values for every slot, 0 where the slot holds no row."""
+        picked = values.at[self.idx].get(mode="promise_in_bounds")
+        mask = self.in_rows.reshape(self.in_rows.shape + (1,) * (values.ndim - 1))
+        return jnp.where(mask, picked, 0.0)
+
+    def gradient(self, p: jax.Array) -> jax.Array:
+        """``G p`` → ``[rows, dim]`` (zero on rows that do not move)."""
+        p_j = self.gather_rows(p)
+        dim = self.displacement.shape[-1]
+        total = (p[:, None] + p_j) * self.coef
+        g = jnp.stack([slot_sum(total * self.displacement[..., d]) for d in range(dim)], axis=-1)
+        return jnp.where(self.moving[:, None], g, 0.0)
+
+    def divergence(self, v: jax.Array) -> jax.Array:
+        """``D v`` of ``[rows, dim]`` velocities (dummies at rest) → ``[rows]``."""
+        v_j = self.gather_rows(v)
+        dim = self.displacement.shape[-1]
+        return slot_sum(self.coef * sum((v_j[..., d] - v[:, d, None]) * self.displacement[..., d]
+                                        for d in range(dim)))
+
+
+def build_projection_system(spec: SolverSpec, geometry: PairGeometry, w_gradient, moving, unknown, rho,
+                            dt) -> ProjectionSystem:
+    """The exact projection's operator from the gradient weights ``[rows, k]`` over every neighbour.
+
+    Args:
+        spec: static spec (n0 of the gradient radius, compressibility).
+        geometry: pair geometry at the predicted positions.
+        w_gradient: ``[rows, k]`` gradient weights, dummies included (their pressure is zero, but
+            ``p_i`` pushes a particle away from them).
+        moving: ``[rows]`` bool, rows the projection moves.
+        unknown: ``[rows]`` bool, rows whose pressure is solved for.
+        rho, dt: density and time step (traced).
+    """
+    rows = geometry.idx.shape[0]
+    in_rows = geometry.idx < rows
+    idx = jnp.where(in_rows, geometry.idx, 0)
+    coef = (spec.dim / spec.n0_gradient) * jnp.where(w_gradient > 0, w_gradient / geometry.distance**2, 0.0)
+    shift = rho * spec.compressibility / dt**2
+    # Jacobi, |column i of G|²: e_sum_i on row i (if it moves) and e_ji = -e_ij on each moving neighbour j
+    e_sq = coef**2 * geometry.distance**2
+    e_sum_sq = sum(slot_sum(coef * geometry.displacement[..., d]) ** 2 for d in range(spec.dim))
+    moving_j = in_rows & moving.at[idx].get(mode="promise_in_bounds")
+    diagonal = jnp.where(moving, e_sum_sq, 0.0) + slot_sum(jnp.where(moving_j, e_sq, 0.0)) + shift
+    diagonal = jnp.where(unknown, diagonal, 1.0)
+    return ProjectionSystem(idx=idx, in_rows=in_rows, coef=coef, displacement=geometry.displacement,
+                            moving=moving, unknown=unknown, shift=jnp.asarray(shift), diagonal=diagonal)
+
+
+def apply_projection(system: ProjectionSystem, v: jax.Array) -> jax.Array:
+    """``A v`` of the exact projection → ``[rows]`` (the identity on rows whose pressure is fixed)."""
+    p = jnp.where(system.unknown, v, 0.0)
+    laplace = -system.divergence(system.gradient(p))
+    return jnp.where(system.unknown, laplace + system.shift * p, v)
+
+
 MULTIGRID_MIN_ROWS = 2000
 """``cg_preconditioner="auto"`` uses multigrid from this many pressure rows (dam break, 2 CPU
 cores: multigrid 2 % slower per step at 1,640 rows, 10 % faster at 2,408, 2.7x at 47k)."""
@@ -165,8 +255,10 @@ def preconditioner(spec: SolverSpec, system: PressureSystem):
     return multigrid_lib.make_preconditioner(pressure_hierarchy(spec), inv_diag, system.multigrid)
 
 
-def apply(system: PressureSystem, v: jax.Array) -> jax.Array:
-    """``A v`` → ``[n]``."""
+def apply(system, v: jax.Array) -> jax.Array:
+    """``A v`` → ``[n]`` (a :class:`PressureSystem` or a :class:`ProjectionSystem`)."""
+    if isinstance(system, ProjectionSystem):
+        return apply_projection(system, v)
     # idx holds only valid particle indices (empty slots point at 0 with zero coupling).
     return system.diagonal * v - slot_sum(system.off * v.at[system.idx].get(mode="promise_in_bounds"))
 
@@ -255,7 +347,11 @@ def _solve_jvp(spec, tol, max_iter, primals, tangents):
     system_dot, b_dot, _ = tangents
     x, k, rel = solve(spec, tol, max_iter, system, b, x0)
     # A ẋ = ḃ - Ȧ x, with Ȧ built from the tangents of the coefficients.
-    a_dot_x = system_dot.diagonal * x - slot_sum(system_dot.off * x[system.idx])
+    if isinstance(system, ProjectionSystem):
+        # A is bilinear in the pair coefficients: its tangent applied to x by forward mode
+        a_dot_x = jax.jvp(lambda s: apply_projection(s, x), (system,), (system_dot,))[1]
+    else:
+        a_dot_x = system_dot.diagonal * x - slot_sum(system_dot.off * x[system.idx])
     rhs = b_dot - a_dot_x
     precondition = preconditioner(spec, system)
 

@@ -17,6 +17,7 @@ from .kernels import lattice_constants
 
 PRESSURE_SOURCES = ("mixed", "original")
 GRADIENTS = ("min", "cmps")
+PROJECTIONS = ("mps", "exact")
 FLUID_SOURCE_TIME_COEFFICIENT = 0.32
 """In scenes without solids the mixed source's density term relaxes over ``τ = 0.32 sqrt(l0 / g_n)``
 (``g_n`` = 9.81 m/s², a fixed constant): 10.2 ms at l0 = 1 cm, what the customary per-step γ = 0.01 gives
@@ -90,6 +91,19 @@ class SolverSpec:
         gradient: pressure-gradient model: ``"min"`` subtracts the neighbourhood
             minimum P̂_i (Koshizuka & Oka 1996); ``"cmps"`` uses the momentum-conserving
             ``(P_i + P_j) - (P̂_i + P̂_j)`` (Khayyer & Gotoh 2008).
+        projection: ``"mps"`` (default): the pressure equation's operator is the MPS Laplacian
+            (Koshizuka & Oka 1996, eq. 12) and the projection uses ``gradient`` (with
+            ``gradient_correction``, ``clamp_negative_pressure``); the Laplacian is not the divergence
+            of that gradient, so the projection is approximate. ``"exact"`` (beyond the paper): the
+            gradient is the momentum-conserving sum form ``G p_i = d/n0 Σ_j (p_i + p_j) r_ij w_ij/|r_ij|²``
+            over the gradient radius (dummies included), the divergence is its negative adjoint
+            (:func:`jaxmps.operators.divergence` on the same weights), and the pressure solves
+            ``(Gᵀ G + α ρ/dt²) p = ρ/dt (s - D u*)`` (``s`` the mixed source's density target), so
+            after the projection ``D u = s`` to CG's tolerance and the pressure step takes kinetic
+            energy out instead of feeding it. It replaces ``gradient``, ``gradient_correction`` and
+            ``clamp_negative_pressure`` (a clamped pressure would not be a projection); it needs
+            ``pressure_source="mixed"`` and ``free_surface="dirichlet"``, and CG is Jacobi-
+            preconditioned (docs/model.md, *An exact projection*).
         free_surface: ``"virtual"`` (default): every moving particle is solved for, and
             the part of its Laplacian neighbourhood that is empty below the surface
             threshold (``β n0 - n``, where positive) is filled with virtual particles at
@@ -235,6 +249,7 @@ class SolverSpec:
     surface_count_ratio: float = 0.85
     pressure_source: str = "mixed"
     gradient: str = "min"
+    projection: str = "mps"
     free_surface: str = "virtual"
     virtual_pressure: str = "auto"
     gradient_correction: bool = True
@@ -302,6 +317,14 @@ class SolverSpec:
             fail("plastic_max_iter", self.plastic_max_iter, "need at least one CG iteration")
         if self.gradient not in GRADIENTS:
             fail("gradient", self.gradient, f"choose one of {GRADIENTS}")
+        if self.projection not in PROJECTIONS:
+            fail("projection", self.projection, f"choose one of {PROJECTIONS}")
+        if self.projection == "exact" and self.pressure_source != "mixed":
+            fail("projection", self.projection, "the exact projection solves for the mixed source's divergence "
+                 "and density target; set pressure_source='mixed'")
+        if self.projection == "exact" and self.free_surface != "dirichlet":
+            fail("projection", self.projection, "the exact projection fixes P = 0 on the flagged free surface; "
+                 "set free_surface='dirichlet' (virtual particles are not part of its gradient)")
         if self.free_surface not in FREE_SURFACES:
             fail("free_surface", self.free_surface, f"choose one of {FREE_SURFACES}")
         if self.virtual_pressure not in VIRTUAL_PRESSURES:

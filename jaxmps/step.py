@@ -287,8 +287,16 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                     visc = viscous_acceleration(state.velocity, geometry, w_lap, params.nu, n0_lap, lam)
                     du_viscous = jnp.where((kind == FLUID)[:, None], dt * visc, 0.0)
                     u_star = u_star + du_viscous
-            div_u = (divergence(_pad_rows(u_star, n), geometry, w_gradient, spec.n0_gradient)
-                     if spec.pressure_source == "mixed" else None)
+            exact = spec.projection == "exact"
+            if exact:
+                # the sum-form gradient and its adjoint divergence, over every neighbour (dummies included)
+                system = pressure_lib.build_projection_system(spec, geometry, pair_weights(geometry, r_gradient),
+                                                              moving, unknown, rho, dt)
+                div_u = system.divergence(u_star)
+            elif spec.pressure_source == "mixed":
+                div_u = divergence(_pad_rows(u_star, n), geometry, w_gradient, spec.n0_gradient)
+            else:
+                div_u = None
             n_source = n_start if spec.pressure_source == "mixed" else n_star
             missing = None
             if spec.free_surface == "virtual":
@@ -309,24 +317,28 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 n0 = spec.n0_density
                 n_source = jnp.where(missing > 0, n0 + spec.surface_density_scale * (n_source - n0), n_source)
             b = jnp.where(unknown, pressure_lib.source_term(spec, rho, dt, n_source, div_u), 0.0)
-            system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing, r_star)
+            if not exact:
+                system = pressure_lib.build_system(spec, geometry, w_lap, unknown, rho, dt, missing, r_star)
             x0 = jnp.where(unknown, state.pressure[:rows], 0.0)
             p, iterations, residual = pressure_lib.solve(spec, spec.cg_tol_model, spec.cg_max_iter, system, b, x0)
-            if spec.clamp_negative_pressure:
+            if spec.clamp_negative_pressure and not exact:
                 p = jnp.maximum(p, 0.0)
             p = jnp.where(unknown, p, 0.0)
 
         # 4. projection
         with jax.named_scope("projection"):
             p_full = _pad_rows(p, n)
-            p_min = neighborhood_min(p_full, geometry, w_gradient, read_by_neighbours=spec.gradient == "cmps")
-            if spec.gradient == "cmps":
-                grad_p = symmetric_gradient(p_full, geometry, w_gradient, spec.n0_gradient, _pad_rows(p_min, n))
+            if exact:
+                grad_p = system.gradient(p)  # the adjoint of the divergence the solve made equal to s
             else:
-                grad_p = gradient(p_full, geometry, w_gradient, spec.n0_gradient, reference=p_min)
-            if spec.gradient_correction:
-                correction = gradient_correction_matrix(geometry, w_gradient, spec.n0_gradient)
-                grad_p = jnp.einsum("nde,ne->nd", correction, grad_p)
+                p_min = neighborhood_min(p_full, geometry, w_gradient, read_by_neighbours=spec.gradient == "cmps")
+                if spec.gradient == "cmps":
+                    grad_p = symmetric_gradient(p_full, geometry, w_gradient, spec.n0_gradient, _pad_rows(p_min, n))
+                else:
+                    grad_p = gradient(p_full, geometry, w_gradient, spec.n0_gradient, reference=p_min)
+                if spec.gradient_correction:
+                    correction = gradient_correction_matrix(geometry, w_gradient, spec.n0_gradient)
+                    grad_p = jnp.einsum("nde,ne->nd", correction, grad_p)
             u_corr = jnp.where(moving[:, None], -dt / rho * grad_p, 0.0)
             velocity = u_star + u_corr
             position = r_star + dt * (u_corr + du_viscous) if spec.viscosity else r_star + dt * u_corr

@@ -179,3 +179,98 @@ def test_surface_density_scale_acts_on_the_surface_rows_only():
     diff = np.abs(runs[1.0] - runs[0.5])[fluid]
     top, deep = y > y.max() - 1.5 * base.spec.l0, y < y.max() - 4.5 * base.spec.l0
     assert diff[top].mean() > 0 and diff[top].mean() > diff[deep].mean(), (diff[top].mean(), diff[deep].mean())
+
+
+def _projection_system(dtype=jnp.float64, n_side=10, seed=0, positions=None):
+    """A disordered block with its bottom two rows as walls (not moving) and a fifth of the rest
+    on the surface (pressure fixed): the exact projection's operator on it."""
+    l0 = 0.01
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(*[np.arange(n_side) * l0] * 2, indexing="ij"), -1).reshape(-1, 2)
+    pos = g + rng.normal(scale=0.1 * l0, size=g.shape) + 2 * l0 if positions is None else positions
+    spec = SolverSpec(dim=2, l0=l0, domain_lo=(0.0, 0.0), domain_hi=((n_side + 4) * l0,) * 2,
+                      projection="exact", free_surface="dirichlet")
+    pos = jnp.asarray(pos, dtype)
+    nbrs = make_neighbor_search(spec).allocate(pos)
+    geom = pair_geometry(pos, nbrs.idx, far=1.0)
+    moving = jnp.asarray(g[:, 1] > 1.5 * l0)
+    unknown = jnp.asarray(rng.uniform(size=len(pos)) > 0.2)
+    system = P.build_projection_system(spec, geom, pair_weights(geom, spec.re_gradient * l0), moving, unknown,
+                                       jnp.asarray(1000.0, dtype), jnp.asarray(1e-3, dtype))
+    return spec, system, rng, np.asarray(pos)
+
+
+def test_exact_projection_divergence_is_the_negative_adjoint_of_its_gradient(x64):
+    # <G p, v> = -<p, D v> for every p and every v at rest on the rows that do not move; so A = -D G is
+    # symmetric positive definite, its Jacobi diagonal is A's, and it equals a dense G assembled column by column
+    _, system, rng, _ = _projection_system()
+    n = system.diagonal.shape[0]
+    p = jnp.asarray(rng.normal(size=n))
+    v = jnp.where(system.moving[:, None], jnp.asarray(rng.normal(size=(n, 2))), 0.0)
+    lhs = float(jnp.vdot(system.gradient(p), v))
+    rhs = -float(jnp.vdot(p, system.divergence(v)))
+    assert abs(lhs - rhs) < 1e-10 * abs(lhs) and abs(lhs) > 0
+    A = _dense(system)
+    np.testing.assert_allclose(A, A.T, atol=1e-9 * np.abs(A).max())
+    assert np.linalg.eigvalsh(A).min() > 0
+    np.testing.assert_allclose(np.diag(A), np.asarray(system.diagonal), rtol=1e-12)
+    G = np.stack([np.asarray(system.gradient(jnp.eye(n)[i])).ravel() for i in range(n)], 1)
+    unknown = np.asarray(system.unknown)
+    shift = float(system.shift)
+    expected = G.T @ G + shift * np.eye(n)
+    np.testing.assert_allclose(A[np.ix_(unknown, unknown)], expected[np.ix_(unknown, unknown)],
+                               atol=1e-9 * np.abs(A).max())
+
+
+@pytest.mark.parametrize("dtype,tol", [(jnp.float32, 1e-5), (jnp.float64, 1e-10)])
+def test_exact_projection_leaves_the_target_divergence(dtype, tol):
+    # after u = u* - dt/rho G p with (G^T G + shift) p = rho/dt (s - D u*), D u = s up to CG's tolerance and the
+    # compressibility term (dt/rho) shift p
+    with jax.enable_x64(dtype == jnp.float64):
+        spec, system, rng, _ = _projection_system(dtype)
+        n = system.diagonal.shape[0]
+        rho, dt = 1000.0, 1e-3
+        u_star = jnp.where(system.moving[:, None], jnp.asarray(rng.normal(scale=0.1, size=(n, 2)), dtype), 0.0)
+        s = jnp.asarray(rng.normal(scale=1.0, size=n), dtype)
+        b = jnp.where(system.unknown, rho / dt * (s - system.divergence(u_star)), 0.0)
+        p, _, _ = P.solve(spec, tol, 2000, system, b, jnp.zeros_like(b))
+        u = u_star - dt / rho * system.gradient(p)
+        left = system.divergence(u) + dt / rho * system.shift * p
+        unknown = np.asarray(system.unknown)
+        scale = np.abs(np.asarray(s - system.divergence(u_star))[unknown]).max()
+        err = np.abs(np.asarray(left - s)[unknown]).max()
+        assert err < (300 if dtype == jnp.float32 else 10) * tol * scale, (err, scale)
+        # the projection takes kinetic energy out where s = 0
+        b0 = jnp.where(system.unknown, -rho / dt * system.divergence(u_star), 0.0)
+        p0, _, _ = P.solve(spec, tol, 2000, system, b0, jnp.zeros_like(b0))
+        u0 = u_star - dt / rho * system.gradient(p0)
+        assert float(jnp.sum(u0**2)) < float(jnp.sum(u_star**2))
+
+
+def test_exact_projection_solve_derivatives_are_implicit_and_correct(x64):
+    # through the pair geometry (positions) and the right-hand side: the tangent of A comes from forward mode
+    spec, system0, _, pos0 = _projection_system(n_side=8)
+    moving, unknown = system0.moving, system0.unknown
+    nbrs = make_neighbor_search(spec).allocate(jnp.asarray(pos0))
+    direction = np.random.default_rng(5).normal(scale=0.02 * spec.l0, size=pos0.shape)
+
+    def f(t, scale_b):
+        pos = jnp.asarray(pos0) + t * direction
+        geom = pair_geometry(pos, nbrs.idx, far=1.0)
+        system = P.build_projection_system(spec, geom, pair_weights(geom, spec.re_gradient * spec.l0), moving,
+                                           unknown, 1000.0, 1e-3)
+        b = jnp.where(unknown, scale_b * (1.0 + pos[:, 1]), 0.0)
+        x, _, _ = P.solve(spec, 1e-13, 2000, system, b, jnp.zeros_like(b))
+        return jnp.sum(x**2)
+
+    check_grads(f, (0.3, 0.7), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5)
+
+
+def test_exact_projection_needs_the_mixed_source_and_the_flagged_surface():
+    box = dict(dim=2, l0=0.01, domain_lo=(0.0, 0.0), domain_hi=(1.0, 1.0))
+    with pytest.raises(ValueError, match="free_surface='dirichlet'"):
+        SolverSpec(**box, projection="exact")
+    with pytest.raises(ValueError, match="pressure_source='mixed'"):
+        SolverSpec(**box, projection="exact", free_surface="dirichlet", pressure_source="original")
+    with pytest.raises(ValueError, match="choose one of"):
+        SolverSpec(**box, projection="adjoint")
