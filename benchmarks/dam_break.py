@@ -1,7 +1,7 @@
 """Dam break at the paper's resolution: surge front against Koshizuka & Oka, cost per simulated second.
 
     python benchmarks/dam_break.py [--l0 0.005] [--t-end 0.26] [--float64] [--stepping both|adaptive|fixed]
-        [--courant 0.2] [--max-dt-halvings 0]
+        [--courant 0.2] [--max-dt-halvings 0] [--set NAME=VALUE ...] [--name dam_break]
 
 Writes results/dam_break.json and .md (+ dam_break_front.png, of the first run: the adaptive step that
 ``jaxmps run dam-break`` takes by default, unless ``--stepping fixed``).
@@ -78,22 +78,28 @@ def main():
     ap.add_argument("--stepping", default="both", choices=["both", "adaptive", "fixed"],
                     help="adaptive: as `jaxmps run dam-break` steps it by default (Courant 0.3 under the Courant-0.3 "
                          "cap, 4 halvings); fixed: the scene's dt (or --courant); both (default): one row each")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a scene or spec setting, as `jaxmps run --set` takes it (e.g. projection=exact)")
     ap.add_argument("--name", default="dam_break", help="results file stem")
     args = ap.parse_args()
+    from jaxmps.cli import parse_sets
+
+    options = parse_sets("dam-break", args.set)
     from jaxmps.scenes import ADAPTIVE_COURANT, ADAPTIVE_MAX_DT_HALVINGS
 
     runs = []
     if args.stepping in ("both", "adaptive"):
         runs.append(("adaptive (`jaxmps run` default)",
                      run(args.l0, args.t_end, args.float64, max_dt_halvings=ADAPTIVE_MAX_DT_HALVINGS,
-                         adaptive_courant=ADAPTIVE_COURANT)))
+                         adaptive_courant=ADAPTIVE_COURANT, **options)))
     if args.stepping in ("both", "fixed"):
         runs.append(("fixed" + (f" C{args.courant:g}" if args.courant else " C0.2"),
                      run(args.l0, args.t_end, args.float64, max_dt_halvings=args.max_dt_halvings,
-                         courant=args.courant)))
+                         courant=args.courant, **options)))
     rows, notes = [], ("Front Z = x/L (L = 0.15 m) against T = t sqrt(2g/L); mean |dZ| against Koshizuka & Oka's MPS "
                        "curve over T in [0.4, 2.9]; RMS relative error against the experiments over T in [0.4, 3.0]. "
-                       "dt: the fixed step, or the adaptive step's cap (its smallest step in the notes). ")
+                       "dt: the fixed step, or the adaptive step's cap (its smallest step in the notes). "
+                       + (f"Settings: {', '.join(f'{k}={v}' for k, v in options.items())}. " if options else ""))
     for label, r in runs:
         ko = r["front"]["vs_koshizuka_oka_mps"]
         rows.append([label, r["l0"], r["particles"], r["dt"], r["steps"], r["ms_per_step"],

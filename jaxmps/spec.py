@@ -101,7 +101,8 @@ class SolverSpec:
             ``(Gᵀ G + α ρ/dt²) p = ρ/dt (s - D u*)`` (``s`` the mixed source's density target), so
             after the projection ``D u = s`` to CG's tolerance and the pressure step takes kinetic
             energy out instead of feeding it. It replaces ``gradient``, ``gradient_correction`` and
-            ``clamp_negative_pressure`` (a clamped pressure would not be a projection); it needs
+            ``clamp_negative_pressure`` (a clamped pressure would not be a projection), and the
+            flagged surface is not shifted (``shifting`` acts on the interior only); it needs
             ``pressure_source="mixed"`` and ``free_surface="dirichlet"``, and CG is Jacobi-
             preconditioned (docs/model.md, *An exact projection*).
         free_surface: ``"virtual"`` (default): every moving particle is solved for, and

@@ -350,7 +350,10 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 w_all_lap = w_lap_all if spec.free_surface == "virtual" else pair_weights(geometry, r_laplacian)
                 shift = shifting_displacement(geometry, w_density, w_all_lap, at_surface, spec.shifting,
                                               spec.n0_density, l0)
-                position = jnp.where((kind == FLUID)[:, None], position + shift, position)
+                # the exact projection leaves its flagged surface unshifted: the tangential shift there made
+                # still water's surface row five times noisier (docs/model.md, *The exact projection in the solver*)
+                shifted = (kind == FLUID) & ~surface if exact else kind == FLUID
+                position = jnp.where(shifted[:, None], position + shift, position)
 
         if spec.friction != "none" and spec.friction_stage == "projected":
             # Static friction against this step's sliding: applied to the projected velocities, so it can

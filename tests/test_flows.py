@@ -219,3 +219,21 @@ def test_coarse_dam_break_with_the_original_source_runs_and_follows_koshizuka_ok
                                  virtual_pressure="zero")
     with pytest.raises(SimulationError, match="Courant"):
         simulate(literal, t_end=0.2, frame_dt=0.005, progress=False)
+
+
+def test_exact_projection_dam_break_follows_the_experiments():
+    """``projection="exact"`` at l0 = 1 cm: the front lies near the experiments, nearer than the fastest
+    peer code's 0.091 RMS relative to Martin & Moyce (``benchmarks/results/peers.md``), and slower than
+    Koshizuka & Oka's MPS curve (docs/model.md, *The exact projection in the solver*: 0.058 and 0.16 L,
+    against the default projection's 0.150 and 0.026 L)."""
+    scene = jaxmps.build_scene("dam-break", l0=0.01, projection="exact", free_surface="dirichlet")
+    kind = np.asarray(scene.state.kind)
+    result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
+    pos = result.frames["position"][:, kind == jaxmps.FLUID]
+    assert np.all(np.isfinite(pos))
+    assert pos[..., 0].min() > -0.5 * scene.spec.l0 and pos[..., 1].min() > -0.5 * scene.spec.l0
+    report = obs.dam_break_report(result.times, result.frames["position"], kind, scene.spec.l0,
+                                  scene.info["column_width"])
+    assert report["vs_martin_moyce"]["n_points"] >= 10
+    assert report["vs_martin_moyce"]["rms_relative"] < 0.09, report["vs_martin_moyce"]
+    assert report["vs_koshizuka_oka_mps"]["mean_relative"] < 0, report["vs_koshizuka_oka_mps"]
