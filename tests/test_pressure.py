@@ -210,11 +210,11 @@ def test_exact_projection_divergence_is_the_negative_adjoint_of_its_gradient(x64
     lhs = float(jnp.vdot(system.gradient(p), v))
     rhs = -float(jnp.vdot(p, system.divergence(v)))
     assert abs(lhs - rhs) < 1e-10 * abs(lhs) and abs(lhs) > 0
-    A = _dense(system)
+    A = np.asarray(jax.vmap(lambda e: P.apply(system, e))(jnp.eye(n))).T  # column i: A e_i
     np.testing.assert_allclose(A, A.T, atol=1e-9 * np.abs(A).max())
     assert np.linalg.eigvalsh(A).min() > 0
     np.testing.assert_allclose(np.diag(A), np.asarray(system.diagonal), rtol=1e-12)
-    G = np.stack([np.asarray(system.gradient(jnp.eye(n)[i])).ravel() for i in range(n)], 1)
+    G = np.asarray(jax.vmap(system.gradient)(jnp.eye(n))).reshape(n, -1).T
     unknown = np.asarray(system.unknown)
     shift = float(system.shift)
     expected = G.T @ G + shift * np.eye(n)
