@@ -237,3 +237,23 @@ def test_exact_projection_dam_break_follows_the_experiments():
     assert report["vs_martin_moyce"]["n_points"] >= 10
     assert report["vs_martin_moyce"]["rms_relative"] < 0.09, report["vs_martin_moyce"]
     assert report["vs_koshizuka_oka_mps"]["mean_relative"] < 0, report["vs_koshizuka_oka_mps"]
+
+
+def test_exact_projection_holds_still_water_after_settling():
+    """``projection="exact"`` with the fluid hard core 0.97 and τ × 1.5 on the test column (one run):
+    after a 3 s settling period the fastest particle stays under 1.5 % of sqrt(gH) and the bottom pressure
+    within 3 % of hydrostatic. In the three round-off runs of ``benchmarks/still_water_seconds.py`` it was
+    at most 0.92-0.99 % from t = 3 s, against 2.1-4.5 % late for the defaults; the 1 % target itself is
+    graded there, where the margin (1-8 %) is too thin for one chaotic trajectory. Guards the option
+    against what made it noisy before (the surface rows shifted: 4.5-5.4 % late in one run of three)."""
+    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, projection="exact",
+                               free_surface="dirichlet", fluid_hard_core_ratio=0.97, source_time=0.015325)
+    kind = np.asarray(scene.state.kind)
+    H, g = 0.2, 9.81
+    result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
+    settled = result.times >= 3.0
+    speed = np.linalg.norm(result.frames["velocity"][settled][:, kind == jaxmps.FLUID], axis=-1)
+    assert speed.max() < 0.015 * np.sqrt(g * H), f"max {speed.max() / np.sqrt(g * H):.4f} sqrt(gH)"
+    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
+                                scene.spec.l0, H, float(scene.params.rho), g)
+    assert abs(ratio.mean() - 1.0) < 0.03, ratio.mean()
