@@ -153,6 +153,7 @@ class ProjectionSystem:
         unknown: ``[rows]`` bool, rows whose pressure is solved for.
         shift: ``[]`` the compressibility term ``α ρ/dt²``.
         diagonal: ``[rows]`` the Jacobi diagonal (1 on rows whose pressure is fixed at 0).
+        multigrid: always None: CG is Jacobi-preconditioned (:func:`preconditioner`).
     """
 
     idx: jax.Array

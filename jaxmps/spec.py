@@ -103,8 +103,11 @@ class SolverSpec:
             energy out instead of feeding it. It replaces ``gradient``, ``gradient_correction`` and
             ``clamp_negative_pressure`` (a clamped pressure would not be a projection), and the
             flagged surface is not shifted (``shifting`` acts on the interior only); it needs
-            ``pressure_source="mixed"`` and ``free_surface="dirichlet"``, and CG is Jacobi-
-            preconditioned (docs/model.md, *An exact projection*).
+            ``pressure_source="mixed"`` and ``free_surface="dirichlet"``, is for fluid scenes (the
+            granular models were measured with the MPS projection), and CG is Jacobi-preconditioned
+            (``cg_preconditioner`` "auto" or "jacobi"; the multigrid levels of the MPS Laplacian
+            did not lower its iterations). Still water quietens, the dam-break front slows
+            (docs/model.md, *The exact projection in the solver*).
         free_surface: ``"virtual"`` (default): every moving particle is solved for, and
             the part of its Laplacian neighbourhood that is empty below the surface
             threshold (``β n0 - n``, where positive) is filled with virtual particles at
@@ -326,6 +329,12 @@ class SolverSpec:
         if self.projection == "exact" and self.free_surface != "dirichlet":
             fail("projection", self.projection, "the exact projection fixes P = 0 on the flagged free surface; "
                  "set free_surface='dirichlet' (virtual particles are not part of its gradient)")
+        if self.projection == "exact" and self.has_solid:
+            fail("projection", self.projection, "the exact projection is for fluid scenes: the granular models "
+                 "were measured with the MPS projection; use projection='mps' with solids")
+        if self.projection == "exact" and self.cg_preconditioner == "multigrid":
+            fail("cg_preconditioner", self.cg_preconditioner, "the exact projection's CG is Jacobi-preconditioned; "
+                 "use cg_preconditioner='auto' or 'jacobi' with projection='exact'")
         if self.free_surface not in FREE_SURFACES:
             fail("free_surface", self.free_surface, f"choose one of {FREE_SURFACES}")
         if self.virtual_pressure not in VIRTUAL_PRESSURES:

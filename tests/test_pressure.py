@@ -266,7 +266,7 @@ def test_exact_projection_solve_derivatives_are_implicit_and_correct(x64):
     check_grads(f, (0.3, 0.7), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5)
 
 
-def test_exact_projection_needs_the_mixed_source_and_the_flagged_surface():
+def test_exact_projection_needs_the_mixed_source_the_flagged_surface_and_a_fluid_scene():
     box = dict(dim=2, l0=0.01, domain_lo=(0.0, 0.0), domain_hi=(1.0, 1.0))
     with pytest.raises(ValueError, match="free_surface='dirichlet'"):
         SolverSpec(**box, projection="exact")
@@ -274,3 +274,8 @@ def test_exact_projection_needs_the_mixed_source_and_the_flagged_surface():
         SolverSpec(**box, projection="exact", free_surface="dirichlet", pressure_source="original")
     with pytest.raises(ValueError, match="choose one of"):
         SolverSpec(**box, projection="adjoint")
+    with pytest.raises(ValueError, match="fluid scenes"):
+        SolverSpec(**box, projection="exact", free_surface="dirichlet", has_solid=True)
+    with pytest.raises(ValueError, match="cg_preconditioner='auto' or 'jacobi'"):
+        SolverSpec(**box, projection="exact", free_surface="dirichlet", cg_preconditioner="multigrid")
+    SolverSpec(**box, projection="exact", free_surface="dirichlet", cg_preconditioner="jacobi")
