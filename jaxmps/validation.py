@@ -31,26 +31,31 @@ def validate_state_arrays(position, velocity, spec):
 
 
 def validate_spacing(state, spec):
-    """Raises if two particles are closer than ``OVERLAP_RATIO · l0``."""
-    from .neighbors import make_neighbor_search, pair_geometry
+    """Raises if two particles are closer than ``OVERLAP_RATIO · l0``.
 
-    search = make_neighbor_search(spec)
-    nbrs = search.allocate(state.position)
-    geom = pair_geometry(state.position, nbrs.idx, far=np.inf)
-    dist = np.asarray(geom.distance)
-    valid = np.asarray(geom.valid)
-    coincident = valid & (dist == np.inf)  # zero-distance pairs carry `far`
-    close = valid & (dist < OVERLAP_RATIO * spec.l0)
-    if coincident.any() or close.any():
-        mask = coincident | close
-        i, k = np.argwhere(mask)[0]
-        j = int(np.asarray(nbrs.idx)[i, k])
-        d = 0.0 if coincident[i, k] else float(dist[i, k])
-        pos = np.asarray(state.position)
-        raise ValueError(
-            f"particles {int(i)} and {j} overlap: {d:.3g} m apart at {pos[i].tolist()} and {pos[j].tolist()}, "
-            f"less than {OVERLAP_RATIO} l0 = {OVERLAP_RATIO * spec.l0:.3g} m; place particles on a lattice of "
-            f"spacing l0 without duplicates")
+    A k-d tree query on the host (scipy's ``cKDTree``): no JAX operation, so checking a scene of a
+    new particle count compiles nothing. (The neighbour list that made this check before compiled
+    about fifty small programs for every new count: 3-7 s of a small scene's set-up.)
+    """
+    from scipy.spatial import cKDTree
+
+    pos = np.asarray(state.position)
+    exact = pos.astype(np.float64)
+    limit = OVERLAP_RATIO * spec.l0
+    pairs = cKDTree(exact).query_pairs(limit, output_type="ndarray")  # i < j, |r_ij| <= limit
+    if len(pairs) == 0:
+        return
+    distance = np.linalg.norm(exact[pairs[:, 1]] - exact[pairs[:, 0]], axis=1)
+    close = distance < limit
+    if not close.any():
+        return
+    pairs, distance = pairs[close], distance[close]
+    first = np.lexsort((pairs[:, 1], pairs[:, 0]))[0]  # the lowest-numbered pair, for a reproducible message
+    (i, j), d = pairs[first], float(distance[first])
+    raise ValueError(
+        f"particles {int(i)} and {int(j)} overlap: {d:.3g} m apart at {pos[i].tolist()} and {pos[j].tolist()}, "
+        f"less than {OVERLAP_RATIO} l0 = {limit:.3g} m; place particles on a lattice of "
+        f"spacing l0 without duplicates")
 
 
 def validate_time_step(dt, l0, speed_scale, nu=0.0, viscous=False):

@@ -234,8 +234,11 @@ def held_piles(settled_heap):
     return _settle_and_hold(base, settle_limit=4.0)
 
 
-def _settle_and_hold(base, settle_limit):
-    """Lattice start and three perturbed starts, each run until settled (or ``settle_limit`` s), then held 1 s."""
+def _settle_and_hold(base, settle_limit, which=range(4)):
+    """Lattice start and three perturbed starts, each run until settled (or ``settle_limit`` s), then held 1 s.
+
+    ``which``: the starts to run (0 the lattice, 1-3 the perturbed ones; each start is the same whichever
+    others run)."""
     import dataclasses
 
     from jaxmps.calibrate import perturbed_positions
@@ -243,7 +246,7 @@ def _settle_and_hold(base, settle_limit):
     solid = np.asarray(base.state.kind) == jaxmps.SOLID
     starts = [base.state.position, *perturbed_positions(base, 3, 0.05, seed=5)]
     runs = []
-    for start in starts:
+    for start in [starts[k] for k in which]:
         scene = dataclasses.replace(base, state=base.state.replace(position=start))
         settled = simulate(scene, t_end=settle_limit, frame_dt=0.05, progress=False,
                            stop_when=ob.settled_stop(1e-3, 0.1))
@@ -294,15 +297,17 @@ def test_granular_model_coulomb_is_the_near_coulomb_option_set():
     assert parse_sets("dam-break", ["granular_model=coulomb"]) == {"granular_model": "coulomb"}  # --set
 
 
-def test_coulomb_configuration_piles_hold_without_creep():
+@pytest.mark.parametrize("start", [[0, 1], [2, 3]], ids=["lattice-perturbed1", "perturbed2-3"])
+def test_coulomb_configuration_piles_hold_without_creep(start):
     """The same four heaps in the near-Coulomb configuration: every one settles (by 6 s) and then moves at
     less than 1 mm/s over a further 1 s, and no particle crosses the first wall layer (measured in
     ``benchmarks/heap_creep.py``: settled at 4.45, 3.46, 5.43 and 2.96 s, then 0.59, 0.59, 0.57 and
     0.54 mm/s; with static friction equal to kinetic the same four settled at 4.9-9.9 s and then moved at
-    0.77-1.15 mm/s, two above 1 mm/s, ``results/heap_creep_column_load_contacts_settle_10s.md``)."""
+    0.77-1.15 mm/s, two above 1 mm/s, ``results/heap_creep_column_load_contacts_settle_10s.md``).
+    Two heaps a test, so that the two halves (about 290 s each on 2 cores) can run on both workers."""
     base = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
                               granular_model="coulomb")
-    runs = _settle_and_hold(base, settle_limit=6.0)
+    runs = _settle_and_hold(base, settle_limit=6.0, which=start)
     times = [run["settle_time"] for run in runs]
     assert all(run["settled"] for run in runs), f"runs stopped at {times} s without settling"
     top = [float(run["max_speed"].max()) for run in runs]

@@ -1,4 +1,5 @@
-"""Executes the notebooks top to bottom at their reduced size, so they never rot."""
+"""Executes the notebooks top to bottom at their "smoke" size (every cell, at the least cost that still runs
+it; a user opening a notebook gets "small"), so they never rot."""
 
 import os
 from pathlib import Path
@@ -12,7 +13,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXMPS_NOTEBOOK_SIZE", "small")
+    monkeypatch.setenv("JAXMPS_NOTEBOOK_SIZE", "smoke")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()

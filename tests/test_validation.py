@@ -68,6 +68,20 @@ def test_overlapping_particles():
         validate_scene(bad)
 
 
+def test_coincident_particles_overlap_and_a_pair_beyond_half_a_spacing_does_not():
+    scene = jaxmps.build_scene("hydrostatic", l0=0.02)
+    for offset, overlaps in [(0.0, True), (0.49, True), (0.51, False)]:
+        pos = np.asarray(scene.state.position).copy()
+        pos[7] = [0.05, 0.35]  # a pair above the water, away from every other particle
+        pos[8] = pos[7] + [offset * 0.02, 0.0]
+        bad = Scene("x", make_state(pos, scene.state.kind), scene.spec, scene.params, scene.info)
+        if overlaps:
+            with pytest.raises(ValueError, match="particles 7 and 8 overlap"):
+                validate_scene(bad)
+        else:
+            validate_scene(bad)
+
+
 def test_spec_rejects_bad_choices():
     with pytest.raises(ValueError, match="pressure_source"):
         SolverSpec(dim=2, l0=0.01, domain_lo=(0, 0), domain_hi=(1, 1), pressure_source="mixd")
