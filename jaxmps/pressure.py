@@ -91,6 +91,11 @@ class PressureSystem:
     diagonal: jax.Array
     multigrid: multigrid_lib.Multigrid | None = None
 
+    def apply(self, v: jax.Array) -> jax.Array:
+        """``A v`` → ``[n]``."""
+        # idx holds only valid particle indices (empty slots point at 0 with zero coupling).
+        return self.diagonal * v - slot_sum(self.off * v.at[self.idx].get(mode="promise_in_bounds"))
+
 
 def build_system(spec: SolverSpec, geometry: PairGeometry, w_laplacian, unknown, rho, dt,
                  missing_weight=None, position=None) -> PressureSystem:
@@ -187,6 +192,12 @@ class ProjectionSystem:
         return slot_sum(self.coef * sum((v_j[..., d] - v[:, d, None]) * self.displacement[..., d]
                                         for d in range(dim)))
 
+    def apply(self, v: jax.Array) -> jax.Array:
+        """``A v`` → ``[rows]`` (the identity on rows whose pressure is fixed)."""
+        p = jnp.where(self.unknown, v, 0.0)
+        laplace = -self.divergence(self.gradient(p))
+        return jnp.where(self.unknown, laplace + self.shift * p, v)
+
 
 def build_projection_system(spec: SolverSpec, geometry: PairGeometry, w_gradient, moving, unknown, rho,
                             dt) -> ProjectionSystem:
@@ -214,13 +225,6 @@ def build_projection_system(spec: SolverSpec, geometry: PairGeometry, w_gradient
     diagonal = jnp.where(unknown, diagonal, 1.0)
     return ProjectionSystem(idx=idx, in_rows=in_rows, coef=coef, displacement=geometry.displacement,
                             moving=moving, unknown=unknown, shift=jnp.asarray(shift), diagonal=diagonal)
-
-
-def apply_projection(system: ProjectionSystem, v: jax.Array) -> jax.Array:
-    """``A v`` of the exact projection → ``[rows]`` (the identity on rows whose pressure is fixed)."""
-    p = jnp.where(system.unknown, v, 0.0)
-    laplace = -system.divergence(system.gradient(p))
-    return jnp.where(system.unknown, laplace + system.shift * p, v)
 
 
 MULTIGRID_MIN_ROWS = 2000
@@ -257,11 +261,8 @@ def preconditioner(spec: SolverSpec, system: PressureSystem):
 
 
 def apply(system, v: jax.Array) -> jax.Array:
-    """``A v`` → ``[n]`` (a :class:`PressureSystem` or a :class:`ProjectionSystem`)."""
-    if isinstance(system, ProjectionSystem):
-        return apply_projection(system, v)
-    # idx holds only valid particle indices (empty slots point at 0 with zero coupling).
-    return system.diagonal * v - slot_sum(system.off * v.at[system.idx].get(mode="promise_in_bounds"))
+    """``A v`` → ``[n]`` (a :class:`PressureSystem` or a :class:`ProjectionSystem`: each applies itself)."""
+    return system.apply(v)
 
 
 STALL_FLOOR_EPS = 1000.0
@@ -347,12 +348,8 @@ def _solve_jvp(spec, tol, max_iter, primals, tangents):
     system, b, x0 = primals
     system_dot, b_dot, _ = tangents
     x, k, rel = solve(spec, tol, max_iter, system, b, x0)
-    # A ẋ = ḃ - Ȧ x, with Ȧ built from the tangents of the coefficients.
-    if isinstance(system, ProjectionSystem):
-        # A is bilinear in the pair coefficients: its tangent applied to x by forward mode
-        a_dot_x = jax.jvp(lambda s: apply_projection(s, x), (system,), (system_dot,))[1]
-    else:
-        a_dot_x = system_dot.diagonal * x - slot_sum(system_dot.off * x[system.idx])
+    # A ẋ = ḃ - Ȧ x: the operator's tangent applied to x, by forward mode through A's coefficients
+    a_dot_x = jax.jvp(lambda s: apply(s, x), (system,), (system_dot,))[1]
     rhs = b_dot - a_dot_x
     precondition = preconditioner(spec, system)
 
