@@ -304,7 +304,8 @@ def test_coulomb_configuration_piles_hold_without_creep(start):
     ``benchmarks/heap_creep.py``: settled at 4.45, 3.46, 5.43 and 2.96 s, then 0.59, 0.59, 0.57 and
     0.54 mm/s; with static friction equal to kinetic the same four settled at 4.9-9.9 s and then moved at
     0.77-1.15 mm/s, two above 1 mm/s, ``results/heap_creep_column_load_contacts_settle_10s.md``).
-    Two heaps a test, so that the two halves (about 290 s each on 2 cores) can run on both workers."""
+    Two heaps a test, so that the two halves can run on both workers (181 s and 150 s in one suite run, warm
+    compilation cache; the four in one test took 576 s in a cold run)."""
     base = jaxmps.build_scene("repose", l0=HEAP_L0, width=0.12, height=0.12, floor_length=0.8, mu=0.4,
                               granular_model="coulomb")
     runs = _settle_and_hold(base, settle_limit=6.0, which=start)
