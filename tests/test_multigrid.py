@@ -32,8 +32,12 @@ def _system(preconditioner, dtype=jnp.float64, n_side=40, seed=0):
     return spec, system, unknown, pos
 
 
-def _dense(fn, n, dtype):
-    return np.stack([np.asarray(fn(jnp.eye(n, dtype=dtype)[i])) for i in range(n)], 1)
+def _dense(fn, n, dtype, block=64):
+    """The ``[n, n]`` matrix of the linear map ``fn`` (``[n] -> [n]``), ``block`` columns at a time through
+    one compiled, vmapped program (applied eagerly one column at a time, the columns cost minutes)."""
+    columns = jax.jit(jax.vmap(fn))
+    eye = np.eye(-(-n // block) * block, n, dtype=dtype)
+    return np.concatenate([np.asarray(columns(jnp.asarray(eye[i:i + block]))) for i in range(0, len(eye), block)])[:n].T
 
 
 def test_coarse_operators_are_galerkin_products(x64):

@@ -98,9 +98,12 @@ def test_single_step_passes_check_grads(x64, material, model, names):
 
     values = tuple(jnp.asarray(float(getattr(scene.params, n)), jnp.float64) for n in names)
     # the step does respond to every parameter checked: some velocity moves by > 1 mm/s per unit
-    # (one forward Jacobian, all parameters' tangents in one compiled, vmapped JVP)
-    tangents = jax.jacfwd(velocity_after_step, argnums=tuple(range(len(names))))(*values)
-    sizes = [float(jnp.abs(t).max()) for t in tangents]
+    # (one JVP per parameter, each tangent one-hot: the same compiled JVP that check_grads runs below)
+    def tangent(k):
+        one_hot = tuple(jnp.asarray(float(i == k), jnp.float64) for i in range(len(names)))
+        return jax.jvp(velocity_after_step, values, one_hot)[1]
+
+    sizes = [float(jnp.abs(tangent(k)).max()) for k in range(len(names))]
     assert min(sizes) > 1e-3, dict(zip(names, sizes))
     check_grads(velocity_after_step, values, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-4)
     if model == "coulomb":
