@@ -156,25 +156,35 @@ def test_angle_of_repose_rollout_gradient_matches_finite_differences_float64():
         assert np.all(np.isfinite(slopes)) and max(abs(v) for v in slopes) > 0.1  # the angle does respond
 
 
-def test_forward_and_reverse_mode_agree():
+@pytest.fixture(scope="module")
+def one_device_derivatives():
+    """The 2-member ensemble's forward Jacobian and reverse gradient of the run-out in (μ, C_x) on one device,
+    at the CPU default (members one after another, ``lax.map``): three tests compare against it."""
     scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
     forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
     reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10)
     theta = np.array([0.5, 1.0])
-    mean, jac, _ = forward.jacobian(theta)
+    mean, jac, values = forward.jacobian(theta)
     target, scale = np.array([mean[0] - 0.01]), np.array([0.01])
     loss, mean_r, grad = reverse.loss_and_grad(theta, target, scale)
-    np.testing.assert_allclose(mean_r, mean, rtol=1e-5)
-    np.testing.assert_allclose(grad, jac[0] * (mean[0] - target[0]) / scale[0] ** 2, rtol=1e-3, atol=1e-6)
+    return dict(scene=scene, theta=theta, mean=mean, jac=jac, values=values, target=target, scale=scale,
+                mean_reverse=mean_r, grad=grad)
 
 
-def test_members_in_lockstep_equal_members_one_after_another():
+def test_forward_and_reverse_mode_agree(one_device_derivatives):
+    d = one_device_derivatives
+    np.testing.assert_allclose(d["mean_reverse"], d["mean"], rtol=1e-5)
+    np.testing.assert_allclose(d["grad"], d["jac"][0] * (d["mean"][0] - d["target"][0]) / d["scale"][0] ** 2,
+                               rtol=1e-3, atol=1e-6)
+
+
+def test_members_in_lockstep_equal_members_one_after_another(one_device_derivatives):
     # the CPU default runs members under lax.map; vmap_width=None steps them in lockstep: same numbers
-    scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
-    theta = np.array([0.5, 1.0])
-    results = [make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, vmap_width=w).jacobian(theta)
-               for w in (1, None)]
-    (mean_1, jac_1, values_1), (mean_all, jac_all, values_all) = results
+    d = one_device_derivatives
+    scene, theta = d["scene"], d["theta"]
+    mean_1, jac_1, values_1 = d["mean"], d["jac"], d["values"]
+    mean_all, jac_all, values_all = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2,
+                                                   vmap_width=None).jacobian(theta)
     np.testing.assert_allclose(values_1, values_all, rtol=1e-5)
     np.testing.assert_allclose(jac_1, jac_all, rtol=1e-3, atol=1e-6)
     with pytest.raises(ValueError, match="vmap_width"):
@@ -258,7 +268,7 @@ def test_plateau_probe_steps_out_to_the_first_lower_loss_and_gives_up_on_a_flat_
     assert len(flat_calls) == 2 * len(PROBE_STEPS) * 2  # bounded: both signs, every step, every parameter
 
 
-def test_members_split_over_two_host_devices_give_the_same_derivatives():
+def test_members_split_over_two_host_devices_give_the_same_derivatives(one_device_derivatives):
     """Each device runs its block of the ensemble (``shard_map``): value, forward Jacobian and reverse
     gradient equal the one-device ones."""
     import json
@@ -282,11 +292,7 @@ print(json.dumps(dict(values=values.tolist(), jac=jac.tolist(), grad=grad.tolist
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     split = json.loads(out.stdout.strip().splitlines()[-1])
-    scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
-    forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
-    reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10)
-    mean, jac, values = forward.jacobian(np.array([0.5, 1.0]))
-    loss, _, grad = reverse.loss_and_grad(np.array([0.5, 1.0]), mean - 0.01, np.array([0.01]))
-    np.testing.assert_allclose(split["values"], values, rtol=1e-5)
-    np.testing.assert_allclose(split["jac"], jac, rtol=1e-4, atol=1e-7)
-    np.testing.assert_allclose(split["grad"], grad, rtol=1e-4, atol=1e-7)
+    d = one_device_derivatives
+    np.testing.assert_allclose(split["values"], d["values"], rtol=1e-5)
+    np.testing.assert_allclose(split["jac"], d["jac"], rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(split["grad"], d["grad"], rtol=1e-4, atol=1e-7)
