@@ -159,10 +159,11 @@ def test_angle_of_repose_rollout_gradient_matches_finite_differences_float64():
 @pytest.fixture(scope="module")
 def one_device_derivatives():
     """The 2-member ensemble's forward Jacobian and reverse gradient of the run-out in (μ, C_x) on one device,
-    at the CPU default (members one after another, ``lax.map``): three tests compare against it."""
+    members one after another (``lax.map``, the CPU default, written out so that the lockstep test compares
+    the two ways on any device): three tests compare against it."""
     scene = jaxmps.build_scene("granular-collapse", mu=0.5, **SMALL)
-    forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2)
-    reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10)
+    forward = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, vmap_width=1)
+    reverse = make_objective(scene, ["mu", "c_x"], ["runout_m"], 0.1, members=2, checkpoint_every=10, vmap_width=1)
     theta = np.array([0.5, 1.0])
     mean, jac, values = forward.jacobian(theta)
     target, scale = np.array([mean[0] - 0.01]), np.array([0.01])
