@@ -34,7 +34,7 @@ def _system(preconditioner, dtype=jnp.float64, n_side=40, seed=0):
 
 def _dense(fn, n, dtype, block=64):
     """The ``[n, n]`` matrix of the linear map ``fn`` (``[n] -> [n]``), ``block`` columns at a time through
-    one compiled, vmapped program (applied eagerly one column at a time, the columns cost minutes)."""
+    one compiled, vmapped program (eager calls, one per column, took minutes)."""
     columns = jax.jit(jax.vmap(fn))
     eye = np.eye(-(-n // block) * block, n, dtype=dtype)
     return np.concatenate([np.asarray(columns(jnp.asarray(eye[i:i + block]))) for i in range(0, len(eye), block)])[:n].T
