@@ -23,6 +23,7 @@ HERE = Path(__file__).resolve().parent
 HARD_CORE = ["--set", "hard_core_ratio=0.9", "--set", "gradient_correction=false"]
 QUICK = [
     ("dam_break.py", ["--l0", "0.01", "--t-end", "0.26"]),
+    ("front_reference_gap.py", []),  # reference data only, no simulation
     ("scaling.py", ["--quick"]),
     ("still_water.py", ["--l0", "0.01", "--t-end", "2", "--width", "0.2", "--height", "0.2"]),
     ("sweep_throughput.py", ["--sizes", "1,4", "--t-end", "0.05"]),
@@ -35,7 +36,8 @@ QUICK = [
     ("step_profile.py", ["--repeats", "3"]),
 ]
 FULL = [
-    ("dam_break.py", []), ("scaling.py", []), ("still_water.py", ["--t-end", "20"]), ("sweep_throughput.py", []),
+    ("dam_break.py", []), ("front_reference_gap.py", []),
+    ("scaling.py", []), ("still_water.py", ["--t-end", "20"]), ("sweep_throughput.py", []),
     ("host_devices.py", []), ("vmap_overhead.py", []),
     ("scene_skipping.py", []), ("stacking_cost.py", []), ("slope_stability.py", []), ("repose_angle.py", []),
     ("gradient_cost.py", []), ("calibration_baseline.py", []), ("ensemble_size.py", []),
