@@ -130,6 +130,20 @@ def test_fuzz_bad_l0(l0):
         jaxmps.build_scene("hydrostatic", l0=l0)
 
 
+@pytest.mark.parametrize("l0", [2e-5, 1e-9, 1e-320])
+def test_a_spacing_that_would_build_too_many_particles_is_an_error_before_anything_is_allocated(l0):
+    # 2e-5: each side fits, the column's 1.1e8 particles do not; 1e-9: one side alone is too long;
+    # 1e-320: the side over l0 overflows to infinity
+    with pytest.raises(ValueError, match=r"l0=.* at most 50,000,000 particles; use a larger l0"):
+        jaxmps.build_scene("dam-break", l0=l0)
+
+
+def test_a_tank_too_large_for_its_spacing_is_an_error_not_an_endless_loop():
+    from jaxmps import geometry
+    with pytest.raises(ValueError, match="tank .* gives 1,000,00.* particles"):
+        geometry.tank((1e4, 1e4), 0.01, wall_layers=1, dummy_layers=2)
+
+
 @settings(max_examples=20, deadline=None)
 @given(slope_deg=st.one_of(st.floats(-90, 0), st.floats(90, 1e3), st.just(float("nan")), st.just(float("inf"))),
        height=st.one_of(st.just(0.12), st.floats(-1, 0.02), st.just(float("nan"))))
