@@ -518,6 +518,10 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
         raise ValueError("Gauss-Newton needs the Jacobian (forward mode); use method='adam' with mode='reverse'")
     if max_iter < 1:
         raise ValueError(f"max_iter={max_iter!r}: need at least one iteration")
+    if out_dir is not None:
+        from .io import prepare_output_folder  # h5py only where outputs are written
+
+        prepare_output_folder(out_dir)  # before the fit: its results must have somewhere to go
 
     scene = build_scene(scene_name, **scene_options)
     if not scene.spec.has_solid and any(name in ("mu", "c_w", "c_x") for name in fit):

@@ -126,6 +126,26 @@ def _dumps(obj, indent=None) -> str:
     return json.dumps(_jsonable(obj), indent=indent)
 
 
+def prepare_output_folder(out_dir) -> Path:
+    """Creates ``out_dir`` (and its parents) and checks that it can be written → the folder's ``Path``.
+
+    Called before a run, a sweep or a fit starts, so that a folder that cannot be made is an error
+    then, not after the work when the first file is written.
+
+    Raises:
+        ValueError: naming the folder and why.
+    """
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"output folder {str(out)!r}: cannot create it ({e.strerror}); choose a folder you can "
+                         f"write to") from e
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"output folder {str(out)!r}: not writable; choose a folder you can write to")
+    return out
+
+
 @contextlib.contextmanager
 def atomic_file(path, suffix: str = ".tmp"):
     """Yields a temporary path beside ``path``; on success it replaces ``path`` atomically.

@@ -171,14 +171,13 @@ def run_and_record(scene, out_dir, t_end: float | None = None, frame_dt: float |
         The summary dict (also in ``summary.json``).
     """
     from . import checkpoint
-    from .io import TrajectoryWriter, read_trajectory, write_json_atomic
+    from .io import TrajectoryWriter, prepare_output_folder, read_trajectory, write_json_atomic
     from .neighbors import make_neighbor_search
 
     if settle_speed is not None and not (math.isfinite(settle_speed) and settle_speed > 0):
         raise ValueError(f"settle_speed={settle_speed!r} m/s: give a positive speed below which the run counts as "
                          f"settled, e.g. 1e-3")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_folder(out_dir)
     t_end = float(scene.info.get("default_t_end", 1.0) if t_end is None else t_end)
     frame_dt = t_end / 50 if frame_dt is None else frame_dt
     print_ = checkpoint.fingerprint(scene, frame_dt=frame_dt, dtype=str(scene.state.position.dtype),

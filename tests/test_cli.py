@@ -108,6 +108,15 @@ def test_fixed_step_and_adaptive_courant_together_is_an_error(tmp_path, capsys):
     assert rc == 2 and "--fixed-step" in capsys.readouterr().err
 
 
+def test_an_output_folder_that_cannot_be_made_is_an_error_before_the_run(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    rc = main(["run", "dam-break", "--l0", "0.02", "--t-end", "0.01", "--out", str(blocker / "run")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "output folder" in err and "a_file" in err and "choose a folder you can write to" in err
+
+
 def test_default_dam_break_run_records_its_adaptive_step(tmp_path):
     out = tmp_path / "run"
     rc = main(["run", "dam-break", "--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set",

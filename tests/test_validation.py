@@ -144,6 +144,22 @@ def test_a_tank_too_large_for_its_spacing_is_an_error_not_an_endless_loop():
         geometry.tank((1e4, 1e4), 0.01, wall_layers=1, dummy_layers=2)
 
 
+@pytest.mark.parametrize("command", ["run", "sweep", "calibrate"])
+def test_an_output_folder_that_cannot_be_made_is_an_error_before_any_work(tmp_path, command):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    out = blocker / "out"  # under a file: no folder can be made there
+    start = {
+        "run": lambda: jaxmps.run_and_record(jaxmps.build_scene("hydrostatic", l0=0.02), out, t_end=0.01,
+                                             progress=False),
+        "sweep": lambda: jaxmps.sweep("hydrostatic", {"nu": [1e-6]}, t_end=0.01, l0=0.02, out_dir=out),
+        "calibrate": lambda: jaxmps.calibrate("repose", {"repose_angle_deg": 25.0}, fit=["mu"], t_end=0.01,
+                                              l0=0.02, out_dir=out, progress=False),
+    }[command]
+    with pytest.raises(ValueError, match="output folder .*a_file.*cannot create it"):
+        start()
+
+
 @settings(max_examples=20, deadline=None)
 @given(slope_deg=st.one_of(st.floats(-90, 0), st.floats(90, 1e3), st.just(float("nan")), st.just(float("inf"))),
        height=st.one_of(st.just(0.12), st.floats(-1, 0.02), st.just(float("nan"))))
