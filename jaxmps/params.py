@@ -43,6 +43,27 @@ class Params:
 SCALAR_FIELDS = ("rho", "nu", "dt", "mu", "c_w", "c_x")
 
 
+_RANGES = {
+    "rho": (lambda v: v > 0, "the density must be positive (kg/m^3), e.g. 1000 for water"),
+    "nu": (lambda v: v >= 0, "the kinematic viscosity must be >= 0 (m^2/s), e.g. 1e-6 for water"),
+    "dt": (lambda v: v > 0, "the time step must be positive (s)"),
+    "mu": (lambda v: v >= 0, "the friction coefficient must be >= 0"),
+    "c_w": (lambda v: 0 < v <= 1, "the stacking coefficient must lie in (0, 1]; the paper uses 0.65"),
+    "c_x": (lambda v: v > 0, "the strip half-width (in l0) must be positive; default 1.0"),
+}
+
+
+def check_parameter(name: str, value) -> None:
+    """Raises ``ValueError`` naming ``name=value`` and the fix where ``value`` (a number or an array, every
+    element checked) is not finite or out of the range of scalar parameter ``name`` (one of ``SCALAR_FIELDS``)."""
+    arr = np.asarray(value, float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"parameter {name}={value!r} is not finite; give a finite number")
+    ok, why = _RANGES[name]
+    if not np.all(ok(arr)):
+        raise ValueError(f"parameter {name}={value!r} is out of range: {why}")
+
+
 def make_params(dim: int, *, rho=1000.0, nu=1e-6, gravity=None, dt=2e-4, mu=0.4, c_w=0.65, c_x=1.0,
                 dtype=None) -> Params:
     """Builds validated :class:`Params`.
@@ -61,21 +82,7 @@ def make_params(dim: int, *, rho=1000.0, nu=1e-6, gravity=None, dt=2e-4, mu=0.4,
         gravity = [0.0] * (dim - 1) + [-9.81]
     values = dict(rho=rho, nu=nu, dt=dt, mu=mu, c_w=c_w, c_x=c_x)
     for name, value in values.items():
-        arr = np.asarray(value, float)
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"parameter {name}={value!r} is not finite; give a finite number")
-    checks = {
-        "rho": (lambda v: v > 0, "the density must be positive (kg/m^3), e.g. 1000 for water"),
-        "nu": (lambda v: v >= 0, "the kinematic viscosity must be >= 0 (m^2/s), e.g. 1e-6 for water"),
-        "dt": (lambda v: v > 0, "the time step must be positive (s)"),
-        "mu": (lambda v: v >= 0, "the friction coefficient must be >= 0"),
-        "c_w": (lambda v: 0 < v <= 1, "the stacking coefficient must lie in (0, 1]; the paper uses 0.65"),
-        "c_x": (lambda v: v > 0, "the strip half-width (in l0) must be positive; default 1.0"),
-    }
-    for name, (ok, why) in checks.items():
-        arr = np.asarray(values[name], float)
-        if not np.all(ok(arr)):
-            raise ValueError(f"parameter {name}={values[name]!r} is out of range: {why}")
+        check_parameter(name, value)
     g = np.asarray(gravity, float)
     if g.shape != (dim,) or not np.all(np.isfinite(g)):
         raise ValueError(f"parameter gravity={gravity!r}: need {dim} finite components (m/s^2)")

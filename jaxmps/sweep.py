@@ -48,7 +48,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import observables as obs
 from .neighbors import make_neighbor_search
-from .params import Params
+from .params import Params, check_parameter
 from .rollout import (batch_mesh, default_vmap_width, make_batch_runner, make_rollout, make_settling_rollout,
                       shard_over_batch)
 from .scenes import build_scene
@@ -112,7 +112,14 @@ def _members(grid_or_samples) -> tuple[list[str], list[dict]]:
         if name not in SWEEPABLE:
             raise ValueError(f"cannot sweep {name!r}: only the traced parameters {SWEEPABLE} vary inside one compiled "
                              f"batch (geometry, l0 and dt change the program; run separate sweeps for those)")
-    return names, [{n: float(m[n]) for n in names} for m in members]
+    members = [{n: float(m[n]) for n in names} for m in members]
+    for i, member in enumerate(members):  # here, not as a NaN row after the batch has run
+        for name, value in member.items():
+            try:
+                check_parameter(name, value)
+            except ValueError as e:
+                raise ValueError(f"sweep member {i} {member}: {e}") from None
+    return names, members
 
 
 MEMORY_FRACTION = 0.5  # of a device's free memory that one compiled batch may use

@@ -152,6 +152,11 @@ def test_grid_parsing_and_errors():
         parse_grid("mu=a:b")
     with pytest.raises(ValueError, match="cannot sweep 'dt'"):
         sweep("dam-break", {"dt": [1e-3]}, t_end=0.01, **SCENE)
+    # a value no run can take is an error before the batch, not a NaN row after it
+    with pytest.raises(ValueError, match=r"sweep member 1 \{'nu': nan\}: parameter nu=nan is not finite"):
+        sweep("dam-break", {"nu": [1e-6, float("nan")]}, t_end=0.01, **SCENE)
+    with pytest.raises(ValueError, match=r"sweep member 0 \{'nu': -0.001\}: parameter nu=-0.001 is out of range"):
+        sweep("dam-break", [{"nu": -1e-3}], t_end=0.01, **SCENE)
 
 
 def test_sweep_command_line(tmp_path, capsys):
