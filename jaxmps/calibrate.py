@@ -60,6 +60,12 @@ from .step import ERROR_MESSAGES, NEIGHBOR_OVERFLOW
 
 FITTABLE = ("mu", "c_w", "c_x", "nu", "rho")
 OBSERVABLES = ("repose_angle_deg", "runout_m", "final_height_m", "kinetic_energy_j")
+TARGET_RANGES = {  # what a measurement of each observable can be; anything else is a typo or a unit slip
+    "repose_angle_deg": (lambda v: 0 < v < 90, "an angle of repose lies strictly between 0 and 90 degrees"),
+    "runout_m": (lambda v: v > 0, "a run-out is a positive length in m"),
+    "final_height_m": (lambda v: v > 0, "a deposit's height is a positive length in m"),
+    "kinetic_energy_j": (lambda v: v >= 0, "a kinetic energy is >= 0 J"),
+}
 # Residual scale of each observable: a residual of 1 is one degree, one centimetre, one joule.
 DEFAULT_SCALES = {"repose_angle_deg": 1.0, "runout_m": 0.01, "final_height_m": 0.01, "kinetic_energy_j": 1.0}
 
@@ -496,6 +502,9 @@ def calibrate(scene_name: str, targets: dict, fit: Sequence[str] = ("mu",), *, t
             raise ValueError(f"target {name!r}: unknown observable; the differentiable ones are {OBSERVABLES}")
         if not math.isfinite(float(value)):
             raise ValueError(f"target {name}={value!r}: must be a finite number")
+        in_range, what = TARGET_RANGES[name]
+        if not in_range(float(value)):
+            raise ValueError(f"target {name}={value!r}: out of range, {what}; check the measurement and its unit")
     fit = tuple(fit)
     if not fit:
         raise ValueError("nothing to fit: name at least one parameter, e.g. fit=['mu']")

@@ -355,6 +355,9 @@ def _cmd_calibrate(args) -> int:
         except ValueError:
             raise ValueError(f"--target {item!r}: the value must be a number") from None
     out = args.out or f"runs/{args.scene}-calibration"
+    # said before the work: the first iteration compiles and differentiates the rollout (minutes)
+    members = f"{args.members} member" + "s" * (args.members != 1)
+    print(f"jaxmps: calibrate {args.scene}: fit {', '.join(args.fit)} to {targets}, {members} -> {out}", flush=True)
     result = calibrate(args.scene, targets, args.fit, t_end=args.t_end, members=args.members, max_iter=args.max_iter,
                        tol=args.tol, method=args.method, jacobian=args.jacobian, verify=args.verify, out_dir=out, **options)
     print(f"jaxmps: {args.members} members split over {result.settings['devices']} "

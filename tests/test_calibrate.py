@@ -195,6 +195,9 @@ def test_members_in_lockstep_equal_members_one_after_another(one_device_derivati
 @pytest.mark.parametrize("bad, match", [
     (dict(targets={"repose_angle": 30.0}), "unknown observable"),
     (dict(targets={"repose_angle_deg": float("nan")}), "finite"),
+    (dict(targets={"repose_angle_deg": 95.0}), "repose_angle_deg=95.0: out of range, an angle of repose lies"),
+    (dict(targets={"runout_m": 0.0}), "runout_m=0.0: out of range, a run-out is a positive length"),
+    (dict(targets={"kinetic_energy_j": -1e-3}), "kinetic_energy_j=-0.001: out of range"),
     (dict(fit=["friction"]), "cannot fit"),
     (dict(fit=["c_w"], c_w=1.5), "c_w"),
     (dict(fit=["mu"], mu=-0.1), "mu"),
@@ -216,6 +219,9 @@ def test_cli_calibrate_writes_report(tmp_path, capsys):
                "--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set", "floor_length=0.6",
                "--t-end", "0.1", "--members", "1", "--max-iter", "1", "--out", str(tmp_path)])
     assert rc in (0, 3)
+    # what is being fitted is said before the minutes of compiling, not only at the end
+    assert capsys.readouterr().out.splitlines()[0] == (
+        f"jaxmps: calibrate granular-collapse: fit mu to {{'runout_m': 0.25}}, 1 member -> {tmp_path}")
     report = json.loads((tmp_path / "calibration.json").read_text())
     assert set(report) >= {"fitted", "history", "iterations", "evaluations", "wall_time_s", "identifiability"}
     assert report["start"]["mu"] == pytest.approx(0.3)
