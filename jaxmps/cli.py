@@ -246,7 +246,13 @@ def _cmd_run(args) -> int:
     observables = summary.get("observables", {})
     front = observables.get("surge_front")
     if front:
-        print(f"jaxmps: surge front vs Koshizuka & Oka MPS: mean |dZ| = {front['vs_koshizuka_oka_mps']['mean_abs']:.3f} L")
+        error = front["vs_koshizuka_oka_mps"]
+        if error["n_points"]:
+            print(f"jaxmps: surge front vs Koshizuka & Oka MPS: mean |dZ| = {error['mean_abs']:.3f} L "
+                  f"over {error['n_points']} of its points")
+        else:  # the comparison window starts at T = 0.4
+            print("jaxmps: surge front vs Koshizuka & Oka MPS: no figure, the run ends before T = t sqrt(2g/L) "
+                  "reaches 0.4 (run longer, e.g. the scene's default --t-end)")
     if "runout_m" in observables:
         angle = observables["repose_angle_deg"]
         settle = observables["settle_time_s"]

@@ -1,4 +1,5 @@
 import json
+import re
 
 import h5py
 import numpy as np
@@ -117,12 +118,16 @@ def test_an_output_folder_that_cannot_be_made_is_an_error_before_the_run(tmp_pat
     assert "output folder" in err and "a_file" in err and "choose a folder you can write to" in err
 
 
-def test_default_dam_break_run_records_its_adaptive_step(tmp_path):
+SMALL_DAM_BREAK = ["--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set", "tank_width=0.3", "--set",
+                   "tank_height=0.3", "--frame-dt", "0.02", "--no-progress", "--no-pictures"]
+
+
+def test_default_dam_break_run_records_its_adaptive_step(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["run", "dam-break", "--l0", "0.02", "--set", "width=0.1", "--set", "height=0.2", "--set",
-               "tank_width=0.3", "--set", "tank_height=0.3", "--t-end", "0.2", "--frame-dt", "0.02", "--out", str(out),
-               "--no-progress", "--no-pictures"])
+    rc = main(["run", "dam-break", *SMALL_DAM_BREAK, "--t-end", "0.2", "--out", str(out)])
     assert rc == 0
+    assert re.search(r"surge front vs Koshizuka & Oka MPS: mean \|dZ\| = \d\.\d{3} L over \d+ of its points",
+                     capsys.readouterr().out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["adaptive_courant"] == 0.3 and summary["max_dt_halvings"] == 4
     assert summary["dt"] == pytest.approx(0.3 * 0.02 / summary["info"]["speed_scale"], rel=0.01)
@@ -132,6 +137,13 @@ def test_default_dam_break_run_records_its_adaptive_step(tmp_path):
     assert frame_dt[0] == pytest.approx(summary["dt"], rel=1e-5)
     assert frame_dt.min() < 0.8 * summary["dt"]
     assert summary["diagnostics"]["courant_max"] <= 0.3 * 1.05
+
+
+def test_a_dam_break_too_short_for_the_front_comparison_says_so(tmp_path, capsys):
+    # T = t sqrt(2g/L) reaches the comparison's first point, 0.4, at t = 0.029 s for L = 0.1 m
+    assert main(["run", "dam-break", *SMALL_DAM_BREAK, "--t-end", "0.02", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "no figure, the run ends before T = t sqrt(2g/L) reaches 0.4" in out and "nan" not in out
 
 
 def test_adaptive_stepping_raises_the_cap_and_leaves_the_scene_as_built():
