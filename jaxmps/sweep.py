@@ -256,11 +256,11 @@ def sweep(scene_name: str, grid, t_end: float, *, observables=None, out_dir=None
         if unknown:
             raise ValueError(f"observables {unknown}: not reported for scene {scene_name!r}; choose from {known}")
     done: list[dict] = []
-    if out_dir:
+    csv_path = Path(out_dir) / "sweep.csv" if out_dir else None
+    if out_dir and jax.process_index() == 0:  # the one process that writes (see below) makes its folder now
         from .io import prepare_output_folder  # h5py only where outputs are written
-        csv_path = prepare_output_folder(out_dir) / "sweep.csv"
-    else:
-        csv_path = None
+
+        prepare_output_folder(out_dir)
     if csv_path is not None and csv_path.exists():
         with open(csv_path) as fh:
             done = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
