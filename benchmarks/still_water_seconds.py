@@ -40,13 +40,14 @@ def measure(options: dict, dt_scale: float, t_end: float) -> dict:
     result, error = common.simulate_to_failure(scene, t_end, frame_dt=0.05, progress=False)
     error = error and error[:120]
     g, rho = 9.81, float(scene.params.rho)
-    scale = np.sqrt(g * H)
+    depth = scene.info["water_depth"]  # H, or the close-packed lattice's whole rows (0.1954 m)
+    scale = np.sqrt(g * depth)
     times = result.times
     speed = np.linalg.norm(result.frames["velocity"][:, fluid], axis=-1) / scale  # [frames, fluid]
     settled = times >= SETTLE - 1e-9
     window = settled & (times <= WINDOW_END + 1e-9)
-    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind, L0, H,
-                                rho, g)
+    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind, L0,
+                                depth, rho, g)
     per_second = [float(speed[(times >= s - 1e-9) & (times < s + 1 - 1e-9)].max())
                   for s in np.arange(SETTLE, np.floor(times[-1] + 1e-9))]
     return dict(dt=float(scene.params.dt), dt_scale=dt_scale, error=error, reached_s=float(times[-1]),

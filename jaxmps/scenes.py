@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import geometry
+from .kernels import lattice_geometry
 from .params import Params, free_fall_speed, make_params
 from .spec import SolverSpec
 from .state import DUMMY, FLUID, SOLID, ParticleState, make_state
@@ -63,7 +64,7 @@ def _assemble(name, l0, dim, moving_position, moving_kind, tank_size, material, 
     re_max = max(spec_options.get("re_density", 2.1), spec_options.get("re_gradient", 2.1),
                  spec_options.get("re_laplacian", 3.1))
     wall_layers, dummy_layers = _layers(re_max)
-    wall_position, wall_kind = geometry.tank(tank_size, l0, wall_layers, dummy_layers)
+    wall_position, wall_kind = geometry.tank(tank_size, l0, wall_layers, dummy_layers, _lattice(spec_options))
     order = np.argsort(wall_kind, kind="stable")  # walls, then dummies last (see SolverSpec.n_dummy)
     wall_position, wall_kind = wall_position[order], wall_kind[order]
     position = np.concatenate([moving_position, wall_position])
@@ -100,6 +101,11 @@ def _assemble(name, l0, dim, moving_position, moving_kind, tank_size, material, 
     return scene
 
 
+def _lattice(spec_options) -> str:
+    """The arrangement the scene lays its particles out on: the spec's ``lattice`` (default square)."""
+    return (spec_options or {}).get("lattice", "square")
+
+
 def dam_break(*, l0: float = 0.005, width: float = 0.15, height: float = 0.30, tank_width: float = 0.60,
               tank_height: float = 0.45, depth: float = 0.1, dim: int = 2, material: str = "fluid",
               nu: float = 1e-6, dt: float | None = None, dtype=None, spec_options=None,
@@ -131,7 +137,7 @@ def dam_break(*, l0: float = 0.005, width: float = 0.15, height: float = 0.30, t
         raise ValueError(f"width={width} m exceeds tank_width={tank_width} m; the column must fit in the tank")
     if height > tank_height * 2:
         raise ValueError(f"height={height} m is over twice tank_height={tank_height} m; raise tank_height")
-    moving = geometry.block((0.0,) * dim, column, l0, "column")
+    moving = geometry.block((0.0,) * dim, column, l0, "column", _lattice(spec_options))
     kind = np.full(len(moving), SOLID if material == "solid" else FLUID, np.int32)
     info = dict(column_width=width, column_height=height, default_t_end=1.0 if material == "fluid" else 1.5)
     return _assemble("dam-break", l0, dim, moving, kind, tank_size, material, nu, dt, free_fall_speed(height), info,
@@ -157,8 +163,11 @@ def hydrostatic(*, l0: float = 0.01, width: float = 0.2, height: float = 0.2, ta
     tank_height = height + 4 * l0 if tank_height is None else tank_height
     water = (width, height) if dim == 2 else (width, depth, height)
     tank_size = (width, tank_height) if dim == 2 else (width, depth, tank_height)
-    moving = geometry.block((0.0,) * dim, water, l0, "water")
+    lattice = _lattice(spec_options)
+    moving = geometry.block((0.0,) * dim, water, l0, "water", lattice)
     kind = np.full(len(moving), FLUID, np.int32)
+    if lattice != "square":  # whole rows: the water's surface is half a row above the top one
+        height = float(moving[:, -1].max() + 0.5 * l0 * lattice_geometry(dim, lattice)[1])
     info = dict(water_depth=height, default_t_end=5.0)
     return _assemble("hydrostatic", l0, dim, moving, kind, tank_size, "fluid", nu, dt, free_fall_speed(height), info,
                      spec_options or {}, param_options or {}, dtype)
@@ -193,7 +202,7 @@ def _solid_column(name, l0, dim, width, height, floor_length, x0, info, dt, dtyp
         raise ValueError(f"dim={dim!r}: {name} is set up in 2D only; use dam-break with material='solid' in 3D")
     if not floor_length > width:
         raise ValueError(f"floor_length={floor_length} m must exceed width={width} m: the column must fit on the floor")
-    moving = geometry.block((x0, 0.0), (width, height), l0, "column")
+    moving = geometry.block((x0, 0.0), (width, height), l0, "column", _lattice(spec_options))
     kind = np.full(len(moving), SOLID, np.int32)
     tank_size = (floor_length, max(height + 4 * l0, 0.1))
     return _assemble(name, l0, dim, moving, kind, tank_size, "solid", 0.0, dt, free_fall_speed(height), info,
@@ -254,9 +263,10 @@ def slope(*, l0: float = 0.01, slope_deg: float = 20.0, height: float = 0.12, fl
     if not 2 * half_base < floor_length:
         raise ValueError(f"slope_deg={slope_deg}, height={height} m: the heap's base ({2 * half_base:.3g} m) does "
                          f"not fit on floor_length={floor_length} m; lengthen the floor or steepen the slope")
-    lattice = geometry.block((0.0, 0.0), (floor_length, height), l0, "heap")
+    lattice = geometry.block((0.0, 0.0), (floor_length, height), l0, "heap", _lattice(spec_options))
+    half_row = 0.5 * l0 * lattice_geometry(dim, _lattice(spec_options))[1]
     centre = 0.5 * floor_length
-    inside = lattice[:, 1] + 0.5 * l0 <= height - np.abs(lattice[:, 0] - centre) * math.tan(math.radians(slope_deg))
+    inside = lattice[:, 1] + half_row <= height - np.abs(lattice[:, 0] - centre) * math.tan(math.radians(slope_deg))
     moving = lattice[inside]
     kind = np.full(len(moving), SOLID, np.int32)
     info = dict(slope_deg=slope_deg, heap_height=height, floor_length=floor_length,

@@ -13,7 +13,7 @@ import numbers
 
 import numpy as np
 
-from .kernels import lattice_constants
+from .kernels import LATTICES, lattice_constants
 
 PRESSURE_SOURCES = ("mixed", "original")
 GRADIENTS = ("min", "cmps")
@@ -237,6 +237,13 @@ class SolverSpec:
             search still sees them correctly (positions are projected into the box).
         neighbor_skin: extra search distance over l0 so lists survive several steps.
         courant_max: a step whose ``max|u| dt / l0`` exceeds this raises an error flag.
+        lattice: the initial arrangement the lattice constants (n0, λ, the neighbour count, the
+            ghost table) are taken from, :data:`jaxmps.kernels.LATTICES`: ``"square"`` (default;
+            Koshizuka & Oka 1996) or ``"hexagonal"`` (triangular in 2D, face-centred cubic in 3D,
+            the same volume ``l0^d`` per particle). The scenes lay their particles out on it.
+            Still water laid out on the close-packed lattice is half as noisy and no longer
+            chaotic; the front of the paper's dam break stays within its target (docs/model.md,
+            *A close-packed start*).
         n_dummy: number of dummy particles, stored last in the particle arrays. Their
             rows are never evaluated (they only enter the number density of others),
             which in 3D skips over half of all particles.
@@ -283,6 +290,7 @@ class SolverSpec:
     has_fluid: bool = True
     has_solid: bool = False
     shifting: float = 0.01
+    lattice: str = "square"
     neighbor_skin: float = 0.6
     courant_max: float = 0.5
     n_dummy: int = 0
@@ -321,6 +329,8 @@ class SolverSpec:
             fail("plastic_max_iter", self.plastic_max_iter, "need at least one CG iteration")
         if self.gradient not in GRADIENTS:
             fail("gradient", self.gradient, f"choose one of {GRADIENTS}")
+        if self.lattice not in LATTICES:
+            fail("lattice", self.lattice, f"choose one of {LATTICES}")
         if self.projection not in PROJECTIONS:
             fail("projection", self.projection, f"choose one of {PROJECTIONS}")
         if self.projection == "exact" and self.pressure_source != "mixed":
@@ -418,24 +428,24 @@ class SolverSpec:
     # Lattice constants, computed from a perfect lattice (see kernels.lattice_constants).
     @property
     def n0_density(self) -> float:
-        return lattice_constants(self.dim, self.re_density)[0]
+        return lattice_constants(self.dim, self.re_density, self.lattice)[0]
 
     @property
     def n0_gradient(self) -> float:
-        return lattice_constants(self.dim, self.re_gradient)[0]
+        return lattice_constants(self.dim, self.re_gradient, self.lattice)[0]
 
     @property
     def n0_laplacian(self) -> float:
-        return lattice_constants(self.dim, self.re_laplacian)[0]
+        return lattice_constants(self.dim, self.re_laplacian, self.lattice)[0]
 
     @property
     def lambda_laplacian(self) -> float:
         """λ of the Laplacian radius in m² (lattice value times l0²)."""
-        return lattice_constants(self.dim, self.re_laplacian)[1] * self.l0**2
+        return lattice_constants(self.dim, self.re_laplacian, self.lattice)[1] * self.l0**2
 
     @property
     def count0_density(self) -> int:
-        return lattice_constants(self.dim, self.re_density)[2]
+        return lattice_constants(self.dim, self.re_density, self.lattice)[2]
 
     @property
     def cutoff(self) -> float:

@@ -308,7 +308,8 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 missing = jnp.where(moving, jnp.maximum(deficit, 0.0), 0.0)
                 if spec.virtual_pressure_model == "ghost":
                     # virtual neighbours carry the pressure extrapolated to zero half a spacing out
-                    deficits, kappas = flat_surface_ghost_table(spec.dim, spec.re_laplacian, spec.surface_beta)
+                    deficits, kappas = flat_surface_ghost_table(spec.dim, spec.re_laplacian, spec.surface_beta,
+                                                                 spec.lattice)
                     missing = missing * jnp.interp(missing, jnp.asarray(deficits, missing.dtype),
                                                    jnp.asarray(kappas, missing.dtype))
             if (spec.pressure_source == "mixed" and spec.free_surface == "virtual"

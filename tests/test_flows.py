@@ -129,6 +129,30 @@ def test_fluid_hard_core_quiets_still_water(still_water):
     assert abs(ratio.mean() - 1.0) < 0.03, ratio.mean()
 
 
+def test_close_packed_still_water_is_quieter(still_water):
+    """The same column laid out on the close-packed lattice (``lattice="hexagonal"``, 19 x 21 particles,
+    0.1954 m deep) over the same window: measured max 2.4 % and RMS 0.30 % of sqrt(gH), against 4.2-5.1 %
+    and 0.55-0.62 % on the square lattice; the three runs dt x (1, 1 + 1e-5, 1 - 1e-5) agree to 0.01 %
+    (``benchmarks/results/still_water_seconds_hexagonal.md``). Still above the 1 % target."""
+    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, lattice="hexagonal")
+    kind = np.asarray(scene.state.kind)
+    depth = scene.info["water_depth"]
+    assert abs(depth - 0.2) < 0.01 and depth != 0.2  # whole rows of the lattice
+    result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
+    settled = result.times >= 1.0
+    speed = np.linalg.norm(result.frames["velocity"][settled][:, kind == jaxmps.FLUID], axis=-1)
+    scale = np.sqrt(9.81 * depth)
+    square_scale = still_water["sqrt_gH"]
+    rms_square = min(np.sqrt(np.mean(run["speed"] ** 2)) for run in still_water["runs"]) / square_scale
+    max_square = min(run["speed"].max() for run in still_water["runs"]) / square_scale
+    assert np.sqrt(np.mean(speed**2)) / scale < 0.7 * rms_square, (np.sqrt(np.mean(speed**2)) / scale, rms_square)
+    assert speed.max() / scale < 0.7 * max_square, (speed.max() / scale, max_square)
+    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
+                                scene.spec.l0, depth, float(scene.params.rho), 9.81)
+    assert abs(ratio.mean() - 1.0) < 0.03, ratio.mean()
+    assert ratio.std() < 0.02, ratio.std()
+
+
 def test_still_water_is_no_noisier_at_half_the_time_step(still_water):
     """The density term relaxes over ``source_time`` whatever dt is, so halving dt leaves the RMS spurious
     speed where it was. Measured: 0.60 % of sqrt(gH) at dt / 2 (max 4.8 %) against 0.62-0.68 % in the three
@@ -193,9 +217,12 @@ def test_viscous_shear_layer_decays_like_its_analytic_modes():
         assert error < 0.12, f"t = {t:.2f} s: RMS error {error:.3f} U of the amplitude"
 
 
-def test_coarse_dam_break_front_follows_koshizuka_oka():
-    """l0 = 1 cm (half the paper's resolution): front within 0.08 L of Koshizuka & Oka's MPS curve."""
-    scene = jaxmps.build_scene("dam-break", l0=0.01)
+@pytest.mark.parametrize("lattice", ["square", "hexagonal"])
+def test_coarse_dam_break_front_follows_koshizuka_oka(lattice):
+    """l0 = 1 cm (half the paper's resolution): front within 0.08 L of Koshizuka & Oka's MPS curve.
+    Measured 0.026 L on the square lattice, 0.056 L on the close-packed one (0.026 L there at 5 mm,
+    ``benchmarks/results/dam_break_hexagonal.md``)."""
+    scene = jaxmps.build_scene("dam-break", l0=0.01, lattice=lattice)
     result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
     report = obs.dam_break_report(result.times, result.frames["position"], scene.state.kind, scene.spec.l0,
                                   scene.info["column_width"])
