@@ -153,6 +153,29 @@ def test_close_packed_still_water_is_quieter(still_water):
     assert ratio.std() < 0.02, ratio.std()
 
 
+def test_brim_full_close_packed_still_water_below_1_percent():
+    """Where the noise on the close-packed lattice comes from: the contact line, where the surface meets a
+    wall that rises above it. In a tank whose walls end at the water's surface (``tank_height`` = the
+    depth), laid out close-packed and with the surface threshold ``surface_beta=0.9``, the column holds
+    still: measured max 0.57 % and RMS 0.07 % of sqrt(gH) over [1, 6] s (flat to 11 s), bottom pressure
+    0.980 with a std below 0.01 %. With 1 cm of wall above the water the same setting gives 9.4 %,
+    and the test tank's walls (4 spacings above) 13 % (docs/model.md, *A close-packed start*)."""
+    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, tank_height=0.2,
+                               lattice="hexagonal", surface_beta=0.9)
+    kind = np.asarray(scene.state.kind)
+    depth = scene.info["water_depth"]
+    pos = np.asarray(scene.state.position)
+    assert pos[kind == jaxmps.WALL, -1].max() < depth  # no wall above the water
+    result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
+    settled = result.times >= 1.0
+    speed = np.linalg.norm(result.frames["velocity"][settled][:, kind == jaxmps.FLUID], axis=-1)
+    assert speed.max() < 0.01 * np.sqrt(9.81 * depth), speed.max() / np.sqrt(9.81 * depth)
+    ratio = obs.bottom_pressure(result.frames["position"][settled], result.frames["pressure"][settled], kind,
+                                scene.spec.l0, depth, float(scene.params.rho), 9.81)
+    assert abs(ratio.mean() - 1.0) < 0.03, ratio.mean()
+    assert ratio.std() < 0.02, ratio.std()
+
+
 def test_still_water_is_no_noisier_at_half_the_time_step(still_water):
     """The density term relaxes over ``source_time`` whatever dt is, so halving dt leaves the RMS spurious
     speed where it was. Measured: 0.60 % of sqrt(gH) at dt / 2 (max 4.8 %) against 0.62-0.68 % in the three
