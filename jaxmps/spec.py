@@ -244,6 +244,14 @@ class SolverSpec:
             Still water laid out on the close-packed lattice is half as noisy and no longer
             chaotic; the front of the paper's dam break stays within its target (docs/model.md,
             *A close-packed start*).
+        hide_dry_walls: leave the wall and dummy particles that lie more than half a spacing above
+            the highest fluid particle of a fluid particle's neighbourhood out of its pair terms
+            (number density, free surface, gradient, Laplacian, viscosity, shifting) for the step:
+            a wall above the water is air to the fluid (:mod:`jaxmps.physics.dry_walls`; beyond
+            the paper). The collision model and the hard cores still see them. Off by default;
+            for open tanks (a lid above the fluid would be hidden from its pressure). With
+            ``lattice="hexagonal"`` and ``surface_beta=0.9`` it holds the test's still water
+            below 1 % of sqrt(gH) (docs/model.md, *A close-packed start*).
         n_dummy: number of dummy particles, stored last in the particle arrays. Their
             rows are never evaluated (they only enter the number density of others),
             which in 3D skips over half of all particles.
@@ -291,6 +299,7 @@ class SolverSpec:
     has_solid: bool = False
     shifting: float = 0.01
     lattice: str = "square"
+    hide_dry_walls: bool = False
     neighbor_skin: float = 0.6
     courant_max: float = 0.5
     n_dummy: int = 0

@@ -44,6 +44,7 @@ from .neighbors import NeighborSearch, compact_slots, gather, overflowed, own, p
 from .kernels import flat_surface_ghost_table
 from .operators import divergence, gradient, gradient_correction_matrix, symmetric_gradient, neighbor_count, neighborhood_min, number_density, pair_weights
 from .physics.collision import collide, hard_core
+from .physics.dry_walls import hide_dry_walls
 from .physics.shifting import shifting_displacement
 from .physics.friction import (contact_crossing_constant, friction_acceleration, implicit_friction,
                                pairwise_friction, stacking_weight, viscoplastic_friction)
@@ -268,6 +269,11 @@ def make_step(spec: SolverSpec, search: NeighborSearch, axis_name: str | None = 
                 full_r_star = jnp.concatenate([r_star, state.position[rows:]])
                 with jax.named_scope("pair_geometry"):
                     geometry = pair_geometry(full_r_star, nbrs.idx, far, rows)
+
+        if spec.hide_dry_walls and spec.has_fluid:
+            # the walls above the local free surface are air to the fluid's pair terms (collisions and cores keep them)
+            geometry = hide_dry_walls(geometry, full_r_star, (kind_all == WALL) | (kind_all == DUMMY),
+                                      kind_all == FLUID, kind == FLUID, l0, far)
 
         # 3. pressure
         with jax.named_scope("pressure"):

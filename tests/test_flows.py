@@ -153,19 +153,21 @@ def test_close_packed_still_water_is_quieter(still_water):
     assert ratio.std() < 0.02, ratio.std()
 
 
-def test_brim_full_close_packed_still_water_below_1_percent():
-    """Where the noise on the close-packed lattice comes from: the contact line, where the surface meets a
-    wall that rises above it. In a tank whose walls end at the water's surface (``tank_height`` = the
-    depth), laid out close-packed and with the surface threshold ``surface_beta=0.9``, the column holds
-    still: measured max 0.57 % and RMS 0.07 % of sqrt(gH) over [1, 6] s (flat to 11 s), bottom pressure
-    0.980 with a std below 0.01 %. With 1 cm of wall above the water the same setting gives 9.4 %,
-    and the test tank's walls (4 spacings above) 13 % (docs/model.md, *A close-packed start*)."""
-    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, tank_height=0.2,
-                               lattice="hexagonal", surface_beta=0.9)
+CLOSE_PACKED_DRY = dict(lattice="hexagonal", surface_beta=0.9, hide_dry_walls=True)
+"""The setting that holds still water below 1 % of sqrt(gH): the close-packed start, the surface threshold
+0.9 and the walls above the water hidden from the fluid (docs/model.md, *A close-packed start*)."""
+
+
+def test_still_water_below_1_percent_close_packed_with_dry_walls_hidden():
+    """The test column in the test's tank (walls 4 spacings above the water), at ``CLOSE_PACKED_DRY``:
+    measured max 0.57 % and RMS 0.08 % of sqrt(gH) over [1, 6] s, flat to 11 s, bottom pressure 0.981 with a
+    std below 0.01 %. Without hiding the dry walls the same setting gives 13 %, and in a tank whose walls
+    end at the water's surface 0.57 % (``benchmarks/results/still_water_seconds_close_packed_dry.md``)."""
+    scene = jaxmps.build_scene("hydrostatic", l0=0.01, width=0.2, height=0.2, **CLOSE_PACKED_DRY)
     kind = np.asarray(scene.state.kind)
     depth = scene.info["water_depth"]
     pos = np.asarray(scene.state.position)
-    assert pos[kind == jaxmps.WALL, -1].max() < depth  # no wall above the water
+    assert pos[kind == jaxmps.WALL, -1].max() > depth + 3 * scene.spec.l0  # the walls rise above the water
     result = simulate(scene, t_end=6.0, frame_dt=0.05, progress=False)
     settled = result.times >= 1.0
     speed = np.linalg.norm(result.frames["velocity"][settled][:, kind == jaxmps.FLUID], axis=-1)
@@ -174,6 +176,8 @@ def test_brim_full_close_packed_still_water_below_1_percent():
                                 scene.spec.l0, depth, float(scene.params.rho), 9.81)
     assert abs(ratio.mean() - 1.0) < 0.03, ratio.mean()
     assert ratio.std() < 0.02, ratio.std()
+    fluid_pos = result.frames["position"][:, kind == jaxmps.FLUID]
+    assert np.all((fluid_pos[..., 0] > 0) & (fluid_pos[..., 0] < 0.21) & (fluid_pos[..., 1] > 0))
 
 
 def test_still_water_is_no_noisier_at_half_the_time_step(still_water):
@@ -240,12 +244,13 @@ def test_viscous_shear_layer_decays_like_its_analytic_modes():
         assert error < 0.12, f"t = {t:.2f} s: RMS error {error:.3f} U of the amplitude"
 
 
-@pytest.mark.parametrize("lattice", ["square", "hexagonal"])
-def test_coarse_dam_break_front_follows_koshizuka_oka(lattice):
+@pytest.mark.parametrize("setting", [{}, {"lattice": "hexagonal"}, CLOSE_PACKED_DRY],
+                         ids=["defaults", "close-packed", "close-packed-dry"])
+def test_coarse_dam_break_front_follows_koshizuka_oka(setting):
     """l0 = 1 cm (half the paper's resolution): front within 0.08 L of Koshizuka & Oka's MPS curve.
-    Measured 0.026 L on the square lattice, 0.056 L on the close-packed one (0.026 L there at 5 mm,
-    ``benchmarks/results/dam_break_hexagonal.md``)."""
-    scene = jaxmps.build_scene("dam-break", l0=0.01, lattice=lattice)
+    Measured 0.026 L at the defaults, 0.056 L on the close-packed lattice, 0.058 L with the still-water
+    setting ``CLOSE_PACKED_DRY``; at 5 mm 0.036 / 0.026 / 0.028 L (``benchmarks/results/dam_break*.md``)."""
+    scene = jaxmps.build_scene("dam-break", l0=0.01, **setting)
     result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
     report = obs.dam_break_report(result.times, result.frames["position"], scene.state.kind, scene.spec.l0,
                                   scene.info["column_width"])
