@@ -248,7 +248,7 @@ def test_viscous_shear_layer_decays_like_its_analytic_modes():
                          ids=["defaults", "close-packed", "close-packed-dry"])
 def test_coarse_dam_break_front_follows_koshizuka_oka(setting):
     """l0 = 1 cm (half the paper's resolution): front within 0.08 L of Koshizuka & Oka's MPS curve.
-    Measured 0.026 L at the defaults, 0.056 L on the close-packed lattice, 0.058 L with the still-water
+    Measured 0.026 L at the defaults, 0.056 L on the close-packed lattice, 0.072 L with the still-water
     setting ``CLOSE_PACKED_DRY``; at 5 mm 0.036 / 0.026 / 0.028 L (``benchmarks/results/dam_break*.md``)."""
     scene = jaxmps.build_scene("dam-break", l0=0.01, **setting)
     result = simulate(scene, t_end=0.26, frame_dt=0.005, progress=False)
