@@ -2,6 +2,8 @@
 
     python benchmarks/stability.py            # paper resolution (~35 min on 2 cores)
     python benchmarks/stability.py --quick    # reduced sizes and times (~6 min)
+    python benchmarks/stability.py --only 1,3 --set lattice=hexagonal --set surface_beta=0.9 \
+        --set hide_dry_walls=True --name stability_still_water_close_packed_dry   # the still-water rows at a setting
 
 1. Still water for 20 s at l0 = 5 mm (0.3 x 0.3 m): mean bottom pressure within 2 % of rho g (H - y),
    its standard deviation over time below 2 %, spurious speed below 1 % of sqrt(gH), no penetration.
@@ -42,12 +44,12 @@ def _run(scene, t_end, frame_dt, progress=True, **stepping):
     return result, error and error.splitlines()[0]
 
 
-def still(l0, size, t_end, settle, perturb=0.0, seed=0):
+def still(l0, size, t_end, settle, perturb=0.0, seed=0, options=None):
     import jax.numpy as jnp
 
     import jaxmps
 
-    scene = jaxmps.build_scene("hydrostatic", l0=l0, width=size, height=size)
+    scene = jaxmps.build_scene("hydrostatic", l0=l0, width=size, height=size, **(options or {}))
     if perturb:
         kind = np.asarray(scene.state.kind)
         rng = np.random.default_rng(seed)
@@ -149,8 +151,15 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="1,2,3,4,5",
                     help="comma-separated test numbers; a subset writes results/stability_only_N[_M...].json/.md")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a setting of the still-water rows (1 and 3), e.g. lattice=hexagonal; the results "
+                         "file takes --name")
+    ap.add_argument("--name", default=None, help="results file stem (default stability[_only_N...])")
     args = ap.parse_args()
     q = args.quick
+    from jaxmps.cli import parse_sets
+
+    options = parse_sets("hydrostatic", args.set)
     only = {int(k) for k in args.only.split(",")}
     if not only <= {1, 2, 3, 4, 5}:
         ap.error(f"--only {args.only}: the tests are numbered 1-5")
@@ -159,7 +168,7 @@ def main():
 
     if 1 in only:
         print("[1] still water", flush=True)
-        sw = still(l0_fluid, 0.2 if q else 0.3, 5.0 if q else 20.0, 1.0)
+        sw = still(l0_fluid, 0.2 if q else 0.3, 5.0 if q else 20.0, 1.0, options=options)
         results["still_water"] = sw
         for name, value, target, ok in still_water.rows_of(sw):
             rows.append([f"1 still water {sw['t_end']:g} s: {name}", value, target, ok])
@@ -192,7 +201,7 @@ def main():
 
     if 3 in only:
         print("[3] perturbed lattice", flush=True)
-        pl = still(0.01 if q else l0_fluid, 0.2 if q else 0.3, 2.0 if q else 5.0, 1.0, perturb=0.1)
+        pl = still(0.01 if q else l0_fluid, 0.2 if q else 0.3, 2.0 if q else 5.0, 1.0, perturb=0.1, options=options)
         results["perturbed_lattice"] = pl
         rows.append([f"3 perturbed lattice (+-0.1 l0): runs {pl['t_end']:g} s, finite", pl["error"] or "ok", "no error",
                      pl["error"] is None and pl["all_finite"]])
@@ -237,12 +246,13 @@ def main():
 
     passed = sum(1 for r in rows if r[3] is True)
     graded = sum(1 for r in rows if isinstance(r[3], bool))
-    notes = (f"{'Quick' if q else 'Full'} mode: fluid l0 = {l0_fluid} m. {passed} of {graded} graded rows pass. "
+    settings = f" Still-water settings: {', '.join(f'{k}={v}' for k, v in options.items())}." if options else ""
+    notes = (f"{'Quick' if q else 'Full'} mode: fluid l0 = {l0_fluid} m.{settings} {passed} of {graded} graded rows pass. "
              "Creep and displacement are of the solid particles; 'above the wall tops' counts fluid that splashed over "
              "the 0.45 m walls (the tank is open), not a failure, including the particles parked at rest outside the "
              "domain where they left it (which they mostly do in the air, through its side faces).")
-    name = "stability" if only == {1, 2, 3, 4, 5} else "stability_only_" + "_".join(map(str, sorted(only)))
-    common.write(name, dict(quick=q, only=sorted(only), results=results, passed=passed, graded=graded),
+    name = args.name or ("stability" if only == {1, 2, 3, 4, 5} else "stability_only_" + "_".join(map(str, sorted(only))))
+    common.write(name, dict(quick=q, only=sorted(only), options=options, results=results, passed=passed, graded=graded),
                  ["test", "figure", "target", "passed"], rows, notes)
 
 
