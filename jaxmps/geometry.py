@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from .kernels import LATTICES, lattice_geometry, lattice_keeps, lattice_points
+from .kernels import lattice_geometry, lattice_keeps, lattice_points
 from .state import DUMMY, WALL
 
 
@@ -61,7 +61,7 @@ def block(origin, size, l0: float, what: str = "block", lattice: str = "square")
         grid = np.meshgrid(*axes, indexing="ij")
         return np.stack([g.ravel() for g in grid], axis=-1)
     dim = len(size)
-    spacing, row = (l0 * v for v in _lattice_geometry(dim, lattice))
+    spacing, row = (l0 * v for v in lattice_geometry(dim, lattice))
     for a, s in enumerate(size):
         cells(s, l0, f"{what} size[{a}]")  # a positive length, not too many spacings
     rows = cells(size[-1], row, f"{what} size[{dim - 1}]")
@@ -87,12 +87,6 @@ def _whole_spacings(length: float, spacing: float, dim: int) -> float:
     if dim == 3 and count % 2 == 0:  # the fcc's even-index-sum points mirror onto themselves for odd counts
         count += 1 if length / spacing > count else -1
     return max(count, 1) * spacing
-
-
-def _lattice_geometry(dim: int, lattice: str):
-    if lattice not in LATTICES:
-        raise ValueError(f"lattice={lattice!r} is not one of {LATTICES}")
-    return lattice_geometry(dim, lattice)
 
 
 def _points(ranges, dim: int, lattice: str, l0: float) -> np.ndarray:
@@ -138,7 +132,7 @@ def tank(inner_size, l0: float, wall_layers: int, dummy_layers: int, lattice: st
 
 def _close_packed_tank(inner_size, l0: float, wall_layers: int, layers: int, lattice: str):
     dim = len(inner_size)
-    spacing, row = (l0 * v for v in _lattice_geometry(dim, lattice))
+    spacing, row = (l0 * v for v in lattice_geometry(dim, lattice))
     for a, s in enumerate(inner_size):
         cells(s, l0, f"tank size[{a}]")
     inner_size = [_whole_spacings(s, spacing, dim) for s in inner_size[:-1]] + [inner_size[-1]]

@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,7 +45,5 @@ def test_hide_dry_walls_is_traced_only_where_set():
         before = traced_terms["dry_walls"]
         search = make_neighbor_search(scene.spec)
         step = make_step(scene.spec, search)
-        import jax
-
         jax.eval_shape(step, scene.state, search.allocate(scene.state.position), scene.params)
         assert traced_terms["dry_walls"] - before == expected
