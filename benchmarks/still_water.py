@@ -22,6 +22,73 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
+def surface_flags_of(spec):
+    """``flags(position, kind) -> [n] bool``: the particles the step's free-surface test marks at ``position``.
+
+    The step's own test, on the step's own building blocks: under ``free_surface="virtual"`` a moving
+    particle is a surface row when its Laplacian-radius number density over every neighbour falls below
+    ``surface_beta n0`` (it then gets virtual zero-pressure neighbours and the surface's shifting); under
+    ``"dirichlet"`` the flag of :func:`jaxmps.pressure.free_surface` (``n* < β n0`` and too few neighbours).
+    With ``hide_dry_walls`` the dry walls are hidden first, as in the step. The step tests the predicted
+    positions of a step; this tests a frame's, the end of a step.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmps import FLUID, SOLID
+    from jaxmps.neighbors import make_neighbor_search, pair_geometry
+    from jaxmps.operators import neighbor_count, number_density, pair_weights
+    from jaxmps.physics.dry_walls import hide_dry_walls
+    from jaxmps.pressure import free_surface
+    from jaxmps.state import DUMMY, WALL
+
+    search = make_neighbor_search(spec)
+    far = 2.0 * spec.cutoff + spec.l0
+
+    @jax.jit
+    def flags(position, kind, nbrs):
+        nbrs = search.update(position, nbrs)
+        rows = position.shape[0] - spec.n_dummy
+        geometry = pair_geometry(position, nbrs.idx, far, rows)
+        if spec.hide_dry_walls and spec.has_fluid:
+            geometry = hide_dry_walls(geometry, position, (kind == WALL) | (kind == DUMMY), kind == FLUID,
+                                      kind[:rows] == FLUID, spec.l0, far)
+        if spec.free_surface == "virtual":
+            n_lap = number_density(pair_weights(geometry, spec.re_laplacian * spec.l0))
+            surface = (kind[:rows] <= SOLID) & (n_lap < spec.surface_beta * spec.n0_laplacian)
+        else:
+            w = pair_weights(geometry, spec.re_density * spec.l0)
+            surface = free_surface(number_density(w), neighbor_count(w), spec) & (kind[:rows] != DUMMY)
+        return jnp.concatenate([surface, jnp.zeros(spec.n_dummy, bool)]), nbrs
+
+    def run(positions, kind):
+        nbrs = search.allocate(positions[0])
+        out = []
+        for position in positions:
+            surface, nbrs = flags(jnp.asarray(position), jnp.asarray(kind), nbrs)
+            out.append(np.asarray(surface))
+        return np.stack(out)
+
+    return run
+
+
+def interior_flagged_as_surface(scene, positions, kind) -> tuple[float, float]:
+    """Fraction of interior fluid particle-frames the free-surface test marks, and the mean surface count.
+
+    Interior: fluid particles more than the Laplacian radius below the frame's highest fluid particle, so
+    the surface cannot truncate their neighbourhood (their walls and dummies complete it at the sides).
+    ``positions`` is ``[frames, n, dim]``.
+    """
+    import jaxmps
+
+    fluid = kind == jaxmps.FLUID
+    surface = surface_flags_of(scene.spec)(positions, kind)  # [frames, n]
+    top = positions[:, fluid, 1].max(axis=1)  # [frames]
+    interior = fluid[None, :] & (positions[..., 1] < top[:, None] - scene.spec.re_laplacian * scene.spec.l0)
+    fraction = float((surface & interior).sum() / max(int(interior.sum()), 1))
+    return fraction, float((surface & fluid[None, :]).sum(axis=1).mean())
+
+
 def measure(scene, t_end: float, settle: float, progress: bool = True) -> dict:
     """Runs still water ``scene`` and returns its bottom-pressure, spurious-speed and penetration figures."""
     import jaxmps
@@ -44,6 +111,7 @@ def measure(scene, t_end: float, settle: float, progress: bool = True) -> dict:
     pos = result.frames["position"][settled][:, fluid]
     penetrations = int(np.sum((pos[..., 0] < 0) | (pos[..., 0] > width) | (pos[..., 1] < 0)))
     ref_speed = math.sqrt(g * H)
+    misflagged, surface_mean = interior_flagged_as_surface(scene, result.frames["position"][settled], kind)
     return dict(l0=l0, width=width, height=H, t_end=t_end, settle=settle,
                 simulated_s=float(result.times[-1]) if len(result.times) else 0.0,
                 particles=int(len(kind)), fluid=int(fluid.sum()), dt=float(scene.params.dt),
@@ -51,6 +119,7 @@ def measure(scene, t_end: float, settle: float, progress: bool = True) -> dict:
                 bottom_pressure_mean_vs_discrete_surface=float(ratio_discrete.mean()),
                 spurious_speed_max=float(speed.max()), spurious_speed_rms=float(np.sqrt((speed**2).mean())),
                 spurious_speed_max_over_sqrt_gH=float(speed.max() / ref_speed), wall_penetrations=penetrations,
+                interior_flagged_as_surface=misflagged, surface_particles_mean=surface_mean,
                 all_finite=bool(np.isfinite(result.frames["position"]).all() and np.isfinite(result.frames["pressure"]).all()),
                 wall_s=result.wall_time, cg_iterations_mean=float(np.mean(result.diagnostics["cg_iterations_mean"])),
                 error=error)
@@ -66,7 +135,11 @@ def rows_of(data: dict) -> list[list]:
             ["max spurious speed / sqrt(gH)", data["spurious_speed_max_over_sqrt_gH"], "< 0.01",
              data["spurious_speed_max_over_sqrt_gH"] < 0.01],
             ["RMS spurious speed (m/s)", data["spurious_speed_rms"], "", ""],
-            ["wall penetrations (particle-frames)", penetrations, "0", penetrations == 0]]
+            ["wall penetrations (particle-frames)", penetrations, "0", penetrations == 0],
+            ["interior fluid particles flagged as surface (fraction of particle-frames; interior: more than "
+             "the Laplacian radius below the top)", data.get("interior_flagged_as_surface", float("nan")), "(figure)", ""],
+            ["fluid particles flagged as surface, mean per frame", data.get("surface_particles_mean", float("nan")),
+             "(figure)", ""]]
 
 
 def main():
