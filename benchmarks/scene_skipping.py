@@ -10,7 +10,8 @@ motion. Also the neighbour-list skin: the default (0.6 l0, lists survive several
 only complete their neighbours' number densities, own no row of the pair arrays and are skipped by the
 list's rebuild (``spec.n_dummy``); the case "dummies given rows" sets ``n_dummy = 0``, so every pair
 term and the rebuild run over them too (they stay fixed and carry no pressure, so the motion is the
-same). Timed over 40 steps from the start of the collapse, after compilation; every case is compiled first and then timed in 5 interleaved rounds (fastest).
+same). Timed over 40 steps from the start of the collapse, after compilation; every case is compiled
+first and then timed in 5 interleaved rounds (fastest).
 """
 
 from __future__ import annotations

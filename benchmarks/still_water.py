@@ -23,7 +23,8 @@ import common  # noqa: E402
 
 
 def surface_flags_of(spec):
-    """``flags(position, kind) -> [n] bool``: the particles the step's free-surface test marks at ``position``.
+    """``flags(positions, kind) -> [frames, n] bool``: the particles the step's free-surface test marks in
+    each frame of ``positions`` (``[frames, n, dim]``; ``kind`` is ``[n]``).
 
     The step's own test, on the step's own building blocks: under ``free_surface="virtual"`` a moving
     particle is a surface row when its Laplacian-radius number density over every neighbour falls below
