@@ -1,7 +1,7 @@
 """Run time against error on the paper's dam break: resolution, Courant number, CG tolerance, source, precision.
 
     python benchmarks/accuracy_cost.py            # full grid (~15-25 min on 2 cores)
-    python benchmarks/accuracy_cost.py --quick    # l0 = 1 and 0.75 cm only, 11 runs (~4 min on 2 cores)
+    python benchmarks/accuracy_cost.py --quick    # l0 = 1 and 0.75 cm only, 9 runs (~3 min on 2 cores)
     python benchmarks/accuracy_cost.py --ladders  # the resolution ladder at the fixed and the adaptive step only
 
 Every run is the fluid dam break (column 0.15 x 0.30 m, tank 0.60 m) to T = t sqrt(2g/L) = 3, each
@@ -41,11 +41,11 @@ def grid(quick: bool, ladders: bool = False) -> list[dict]:
     if quick:
         ladder = [0.01, 0.0075]
         configs = [dict(BASE, l0=l0) for l0 in ladder]
-        configs += [dict(BASE, l0=l0, **ADAPTIVE) for l0 in ladder]
+        configs += [dict(BASE, l0=0.01, **ADAPTIVE)]  # the adaptive ladder: the full grid's
         # the fixed steps at Courant 0.3 and 0.4 only show the run-time guard stopping them at the far
         # wall, which stability.py's Courant sweep already grades; quick runs them with halvings only
         configs += [dict(BASE, l0=0.01, courant=0.1)]
-        configs += [dict(BASE, l0=0.01, courant=c, max_dt_halvings=4) for c in (0.3, 0.4)]
+        configs += [dict(BASE, l0=0.01, courant=0.3, max_dt_halvings=4)]  # 0.4 with halvings: the full grid's
         configs += [dict(BASE, l0=0.01, cg_tol=t) for t in (1e-3, 1e-7)]
         configs += [dict(BASE, l0=0.01, pressure_source="original"), dict(BASE, l0=0.01, float64=True)]
         return configs

@@ -1,7 +1,7 @@
 """Numerical stability stress tests, one row each: passed or not, with the figure.
 
     python benchmarks/stability.py            # paper resolution (~35 min on 2 cores)
-    python benchmarks/stability.py --quick    # reduced sizes and times (~6 min)
+    python benchmarks/stability.py --quick    # reduced sizes and times (~2.5 min)
     python benchmarks/stability.py --only 1,3 --set lattice=hexagonal --set surface_beta=0.9 \
         --set hide_dry_walls=True --name stability_still_water_close_packed_dry   # the still-water rows at a setting
 
@@ -215,6 +215,8 @@ def main():
         hold = 2.0 if q else 10.0
         results["pile"] = []
         for solve, (_, graded_solve) in PILE_SOLVES.items():
+            if q and not graded_solve:
+                continue  # a figure, not graded: the full mode's
             p = pile(0.01, hold, solve)
             results["pile"].append(p)
             rows.append([f"4 pile 20 deg, mu 0.8, {solve}: creep speed over the last {hold / 2:g} s (m/s, mean / max)",
@@ -228,14 +230,15 @@ def main():
     if 5 in only:
         print("[5] high impact", flush=True)
         im = impact(l0_fluid, 1.0 if q else 3.0)
-        fixed = impact(l0_fluid, 1.0 if q else 3.0, adaptive=False)
+        fixed = None if q else impact(l0_fluid, 3.0, adaptive=False)  # a figure, not graded: the full mode's
         results["impact"], results["impact_fixed_step"] = im, fixed
         rows.append([f"5 dam break to {im['t_end']:g} s as `jaxmps run` steps it (adaptive C0.3): runs, frames finite",
                      im["error"] or f"ok ({im['steps']} steps, max Courant {im['courant_max']:.2f})", "no error",
                      im["error"] is None and im["frames_finite"]])
-        rows.append([f"5 dam break to {fixed['t_end']:g} s at the fixed Courant-0.2 step: runs, frames finite",
-                     fixed["error"] or f"ok ({fixed['steps']} steps, max Courant {fixed['courant_max']:.2f})",
-                     "(figure)", ""])
+        if fixed is not None:
+            rows.append([f"5 dam break to {fixed['t_end']:g} s at the fixed Courant-0.2 step: runs, frames finite",
+                         fixed["error"] or f"ok ({fixed['steps']} steps, max Courant {fixed['courant_max']:.2f})",
+                         "(figure)", ""])
         rows.append(["5 max fluid pressure / rho g H (column)", im["max_pressure_over_rho_g_H"], "finite (figure)",
                      math.isfinite(im["max_pressure_over_rho_g_H"])])
         rows.append(["5 particles through a wall (final frame)", im["escaped_through_walls_final"], "0",

@@ -1,7 +1,7 @@
 """Share of the stacking weight (and of each friction solve) in the solid step, at ~2k and ~50k particles.
 
     python benchmarks/stacking_cost.py
-    python benchmarks/stacking_cost.py --scales 1,2.5    # the quick suite's sizes (3k and 14k particles)
+    python benchmarks/stacking_cost.py --scales 1        # the quick suite's size
 
 The solid dam break (the paper's geometry at l0 = 5 mm, scaled up for the large size). Times, after
 compilation, the O(n log n) stacking weight alone and the whole step with the implicit, the
